@@ -1,0 +1,1 @@
+"""Analysis: metrics, the evaluation protocol (Sec. V), tables, figures, the reproduction."""

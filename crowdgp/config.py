@@ -1,0 +1,202 @@
+"""The one configuration of a crowdgp run: frozen, validated, defaults are the paper's values.
+
+Every output file carries the config it was made with (``Config.to_dict``), the data's SHA-256 and
+the code version (:mod:`crowdgp.provenance`). Override explicitly:
+``Config().replace(grid_size=6)`` or ``Config.from_dict(d)``; unknown keys are errors.
+
+Paper values (Vemula et al. 2017, Sec. V-B): M = 4, an 80 x 80 pixel window, the first 50
+pedestrians train, S = 100 samples, H in {1, 2, 5, 10, 20}, 11-pedestrian scenarios, 5 of them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+from crowdgp.errors import ConfigError
+
+MEAN_FUNCTIONS = ("zero", "constant")
+PRIOR_MODES = ("flat", "weak")
+CONDITIONING = ("own", "own+train")
+IGP_POINT = ("map", "weighted_mean")
+
+#: Original archive of the BIWI Walking Pedestrians dataset (ETH Computer Vision Lab).
+DEFAULT_FETCH_URL = "http://www.vision.ee.ethz.ch/datasets_extra/ewap_dataset_full.tgz"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """All knobs of a run. Units: pixels (px) for the model, seconds, steps.
+
+    Attributes are grouped by concern; each is validated in ``__post_init__``.
+    """
+
+    # --- data -------------------------------------------------------------------------------
+    #: seconds between consecutive annotations (0.4 s in ETH/UCY: 2.5 fps annotation)
+    seconds_per_step: float = 0.4
+    #: number of pedestrians (in order of first appearance, ties by id) that train the models
+    num_train: int = 50
+    #: steps of the final heading used to assign a training pedestrian's true goal
+    goal_heading_steps: int = 5
+    fetch_url: str = DEFAULT_FETCH_URL
+
+    # --- occupancy grid (eq. 2) ---------------------------------------------------------------
+    #: M: cells per side of the grid
+    grid_size: int = 4
+    #: side of the square window centred on the agent, pixels
+    window_px: float = 80.0
+
+    # --- interaction model (eqs. 3-4) ---------------------------------------------------------
+    #: GP mean function per goal and axis: "zero" (paper-literal) or "constant"
+    mean_function: str = "constant"
+    #: "flat": type-II maximum likelihood (the paper); "weak": MAP under weakly informative priors
+    prior: str = "flat"
+    #: jitter added to the kernel diagonal (px^2/step^2); raise it if Cholesky gives NaNs
+    jitter: float = 1e-8
+    #: bounds of log-hyperparameters in the optimiser (lengthscale in grid counts, sigma in px/step)
+    lengthscale_bounds: tuple[float, float] = (1e-2, 1e3)
+    sigma_f_bounds: tuple[float, float] = (1e-3, 1e3)
+    sigma_n_bounds: tuple[float, float] = (1e-3, 1e3)
+    #: L-BFGS restarts from jittered initial points (best optimum kept)
+    map_restarts: int = 3
+    map_seed: int = 0
+
+    # --- prediction (eqs. 5-8, Algorithm 1) ---------------------------------------------------
+    num_samples: int = 100
+    horizons: tuple[int, ...] = (1, 2, 5, 10, 20)
+    #: "own": each agent's GP conditioned on its own observed pairs (the paper);
+    #: "own+train": on its goal's training pairs as well (beyond the paper)
+    conditioning: str = "own"
+    #: fewer observed pairs than this: the goal posterior is the prior (said so in the result)
+    min_pairs_for_goal: int = 1
+    predict_seed: int = 0
+
+    # --- IGP baseline (Trautman & Krause 2010, the paper's variant) ----------------------------
+    igp_alpha: float = 0.99
+    igp_h_px: float = 20.0
+    igp_samples: int = 100
+    igp_heading_steps: int = 5
+    igp_point: str = "map"
+
+    # --- evaluation protocol (Sec. V) ---------------------------------------------------------
+    scenario_size: int = 11
+    num_scenarios: int = 5
+    collision_radius_m: float = 0.2
+    bootstrap_samples: int = 1000
+    bootstrap_seed: int = 0
+
+    def __post_init__(self) -> None:
+        _positive("seconds_per_step", self.seconds_per_step)
+        _positive_int("num_train", self.num_train)
+        _positive_int("goal_heading_steps", self.goal_heading_steps)
+        _positive_int("grid_size", self.grid_size)
+        _positive("window_px", self.window_px)
+        _choice("mean_function", self.mean_function, MEAN_FUNCTIONS)
+        _choice("prior", self.prior, PRIOR_MODES)
+        _choice("conditioning", self.conditioning, CONDITIONING)
+        _choice("igp_point", self.igp_point, IGP_POINT)
+        _positive("jitter", self.jitter)
+        for name in ("lengthscale_bounds", "sigma_f_bounds", "sigma_n_bounds"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo < hi and math.isfinite(hi)):
+                raise ConfigError(f"{name} must be 0 < low < high < inf, got {(lo, hi)}")
+        _nonneg_int("map_restarts", self.map_restarts)
+        _positive_int("num_samples", self.num_samples)
+        if not self.horizons or any(int(h) != h or h < 1 for h in self.horizons):
+            raise ConfigError(f"horizons must be positive integers, got {self.horizons}")
+        if list(self.horizons) != sorted(set(self.horizons)):
+            raise ConfigError(f"horizons must be strictly increasing, got {self.horizons}")
+        _nonneg_int("min_pairs_for_goal", self.min_pairs_for_goal)
+        if not 0.0 <= self.igp_alpha < 1.0:
+            raise ConfigError(f"igp_alpha must be in [0, 1), got {self.igp_alpha}")
+        _positive("igp_h_px", self.igp_h_px)
+        _positive_int("igp_samples", self.igp_samples)
+        _positive_int("igp_heading_steps", self.igp_heading_steps)
+        if self.scenario_size < 2:
+            raise ConfigError(f"scenario_size must be >= 2, got {self.scenario_size}")
+        _positive_int("num_scenarios", self.num_scenarios)
+        _positive("collision_radius_m", self.collision_radius_m)
+        _positive_int("bootstrap_samples", self.bootstrap_samples)
+
+    @property
+    def cell_px(self) -> float:
+        """Side of one grid cell, pixels."""
+        return self.window_px / self.grid_size
+
+    @property
+    def num_cells(self) -> int:
+        """M^2, the dimension of an occupancy grid vector."""
+        return self.grid_size**2
+
+    @property
+    def max_horizon(self) -> int:
+        return max(self.horizons)
+
+    def replace(self, **changes: Any) -> Config:
+        """A validated copy with ``changes`` applied (unknown keys are errors)."""
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ConfigError(f"unknown config keys: {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> Config:
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(values) - set(names)
+        if unknown:
+            raise ConfigError(f"unknown config keys: {sorted(unknown)}")
+        kwargs = {}
+        for key, value in values.items():
+            default = names[key].default
+            kwargs[key] = tuple(value) if isinstance(default, tuple) else value
+        return cls(**kwargs)
+
+    @classmethod
+    def from_json(cls, text: str) -> Config:
+        return cls.from_dict(json.loads(text))
+
+
+def quick_config() -> Config:
+    """A tiny configuration for smoke tests and ``--quick`` runs (minutes -> seconds)."""
+    return Config(
+        num_train=20,
+        num_samples=16,
+        horizons=(1, 2, 5),
+        map_restarts=0,
+        igp_samples=16,
+        num_scenarios=2,
+        scenario_size=6,
+        bootstrap_samples=50,
+    )
+
+
+def _plain(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def _positive_int(name: str, value: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and value > 0):
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _nonneg_int(name: str, value: int) -> None:
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= 0):
+        raise ConfigError(f"{name} must be a non-negative integer, got {value!r}")
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {choices}, got {value!r}")

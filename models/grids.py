@@ -1,0 +1,91 @@
+"""Occupancy grids (Vemula et al. 2017, Sec. IV-A, eq. 2).
+
+Around an agent at pixel position ``p`` (x=col, y=row) an ``M x M`` grid covers the square window
+``[p - W/2, p + W/2)`` on both image axes, each cell ``W/M`` pixels wide. Cell ``(a, b)`` holds
+neighbours with ``a = floor((dx + W/2) / c)`` (column offset, ``a = 0`` is the left, smaller x) and
+``b = floor((dy + W/2) / c)`` (row offset, ``b = 0`` is the top of the image, smaller y).
+
+Boundary rule: half-open cells, ``[low, high)``: a neighbour exactly at ``+W/2`` is outside, one at
+``-W/2`` is inside the first cell. The grid is flattened row-major over the image:
+``index = a + M * b`` (eq. 2's ``a + M(b-1)`` with 0-based ``b``), so the first ``M`` entries
+are the top row of the window. The frame is the image's: "up" (towards smaller rows) is
+``b = 0`` whatever the agent's heading.
+
+Every function is written for one agent and vmapped; it works on NumPy and JAX arrays.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+
+def cell_of(offset: ArrayLike, grid_size: int, window_px: float) -> tuple[Array, Array]:
+    """Cell ``(a, b)`` of a relative offset ``(..., 2)`` (dx, dy) in pixels, and whether inside.
+
+    Returns:
+        ``(index, inside)``: flat index ``a + M b`` (``(...,)`` int) and ``(...,)`` bool.
+    """
+    offset = jnp.asarray(offset)
+    cell = window_px / grid_size
+    ab = jnp.floor((offset + window_px / 2.0) / cell).astype(jnp.int32)
+    inside = jnp.all((ab >= 0) & (ab < grid_size), axis=-1)
+    index = ab[..., 0] + grid_size * ab[..., 1]
+    return jnp.where(inside, index, 0), inside
+
+
+def occupancy_grid(
+    ego: ArrayLike, others: ArrayLike, others_valid: ArrayLike, grid_size: int, window_px: float
+) -> Array:
+    """Occupancy grid of one agent (eq. 2).
+
+    Args:
+        ego: ``(2,)`` the agent's position, pixels (x, y).
+        others: ``(K, 2)`` positions of the other agents, pixels. NaN rows are ignored.
+        others_valid: ``(K,)`` bool, which rows are agents present in this frame (the caller
+            excludes the agent itself here: an agent never counts itself).
+        grid_size: M. window_px: W.
+
+    Returns:
+        ``(M*M,)`` float counts of neighbours per cell.
+    """
+    others = jnp.asarray(others)
+    offset = others - jnp.asarray(ego)
+    index, inside = cell_of(offset, grid_size, window_px)
+    valid = jnp.asarray(others_valid) & inside & jnp.all(jnp.isfinite(others), axis=-1)
+    return jnp.zeros(grid_size * grid_size, dtype=others.dtype).at[index].add(
+        valid.astype(others.dtype)
+    )
+
+
+def frame_grids(
+    positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float
+) -> Array:
+    """Grids of every agent of one frame, each counting every other present agent.
+
+    Args:
+        positions: ``(K, 2)`` pixels (NaN where absent). present: ``(K,)`` bool.
+
+    Returns:
+        ``(K, M*M)``; rows of absent agents are all zero.
+    """
+    positions = jnp.asarray(positions)
+    present = jnp.asarray(present)
+    k = positions.shape[0]
+    not_self = ~jnp.eye(k, dtype=bool)
+
+    def one(i):
+        return occupancy_grid(positions[i], positions, present & not_self[i], grid_size, window_px)
+
+    grids = jax.vmap(one)(jnp.arange(k))
+    return jnp.where(present[:, None], grids, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))
+def scene_grids(positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float) -> Array:
+    """Grids of every agent at every frame: ``(F, P, 2)``, ``(F, P)`` -> ``(F, P, M*M)``."""
+    return jax.vmap(lambda x, m: frame_grids(x, m, grid_size, window_px))(positions, present)
