@@ -1,0 +1,111 @@
+"""Reporting the learned hyperparameters: a table for the terminal and the lengthscale maps.
+
+The lengthscale maps show, per goal and axis, the ``M x M`` ARD lengthscales on the image-axis
+grid (top row = cells above the agent, towards smaller image rows): short lengthscales mark the
+cells whose occupancy changes the velocity (the paper's analysis, Sec. V-C).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from crowdgp.atomic import atomic_path
+from crowdgp.inference.map_fit import AXES, InteractionFit
+
+
+def hyperparameter_table(fit: InteractionFit, destinations_px: np.ndarray | None = None) -> str:
+    """A plain-text table: per goal and axis, sigma_f, sigma_n, mean, log ML and lengthscales."""
+    m2 = fit.hyper.lengthscale.shape[-1]
+    m = int(round(np.sqrt(m2)))
+    lines = []
+    head = f"{'goal':>4} {'axis':>4} {'peds':>5} {'pairs':>6} {'grids':>6} {'sigma_f':>8} {'sigma_n':>8} {'mean':>7} {'logML':>10} ok"
+    lines.append(head)
+    lines.append("-" * len(head))
+    for g in range(fit.num_goals):
+        for a, name in enumerate(AXES):
+            lines.append(
+                f"{g:>4} {name:>4} {int(fit.num_peds[g]):>5} {int(fit.num_pairs[g]):>6} "
+                f"{int(fit.num_distinct[g]):>6} {float(fit.hyper.sigma_f[g, a]):>8.3f} "
+                f"{float(fit.hyper.sigma_n[g, a]):>8.3f} {float(fit.hyper.mean[g, a]):>7.2f} "
+                f"{float(fit.log_marginal[g, a]):>10.2f} {'yes' if fit.converged[g, a] else 'NO'}"
+            )
+    lines.append("")
+    lines.append(f"lengthscales (neighbour counts), {m}x{m} grid, top row = above the agent in the image:")
+    for g in range(fit.num_goals):
+        where = "" if destinations_px is None else f" at px ({destinations_px[g, 0]:.0f}, {destinations_px[g, 1]:.0f})"
+        for a, name in enumerate(AXES):
+            ls = np.asarray(fit.hyper.lengthscale[g, a]).reshape(m, m)
+            lines.append(f"goal {g}{where}, {name}:")
+            lines.extend("   " + " ".join(f"{v:9.3g}" for v in row) for row in ls)
+    return "\n".join(lines)
+
+
+def plot_lengthscales(fit: InteractionFit, path: str | Path, destinations_px: np.ndarray | None = None) -> Path:
+    """Figure of the ``M x M`` lengthscale maps (log10 colour) per goal (columns) and axis (rows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m2 = fit.hyper.lengthscale.shape[-1]
+    m = int(round(np.sqrt(m2)))
+    g_n = fit.num_goals
+    fig, axes = plt.subplots(2, g_n, figsize=(2.6 * g_n + 1, 5.4), squeeze=False, constrained_layout=True)
+    logs = np.log10(np.asarray(fit.hyper.lengthscale))
+    vmin, vmax = float(np.min(logs)), float(np.max(logs))
+    im = None
+    for g in range(g_n):
+        for a, name in enumerate(AXES):
+            ax = axes[a, g]
+            grid = logs[g, a].reshape(m, m)
+            im = ax.imshow(grid, cmap="viridis_r", vmin=vmin, vmax=vmax, extent=(-0.5, m - 0.5, m - 0.5, -0.5))
+            for b in range(m):
+                for c in range(m):
+                    ax.text(c, b, f"{10 ** grid[b, c]:.2g}", ha="center", va="center", fontsize=7,
+                            color="white" if grid[b, c] < (vmin + vmax) / 2 else "black")
+            ax.plot([(m - 1) / 2], [(m - 1) / 2], marker="+", color="red", ms=10)
+            title = f"goal {g}, v_{name}"
+            if destinations_px is not None:
+                title += f"\n-> ({destinations_px[g, 0]:.0f}, {destinations_px[g, 1]:.0f}) px"
+            ax.set_title(title, fontsize=9)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.colorbar(im, ax=axes, shrink=0.8, label="log10 lengthscale (short = relevant cell)")
+    fig.suptitle("ARD lengthscales per grid cell (image axes; + = agent)")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
+def plot_training_tracks(scene, train_ids, goals, path: str | Path) -> Path:
+    """The training tracks over the reference image, coloured by their true goal."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 6), constrained_layout=True)
+    if scene.reference_image is not None:
+        ax.imshow(plt.imread(scene.reference_image))
+    colors = plt.get_cmap("tab10")
+    for pid, g in zip(train_ids, goals):
+        tr = scene.track(int(pid))
+        ax.plot(tr.px[:, 0], tr.px[:, 1], color=colors(int(g) % 10), lw=1.2)
+        ax.plot(tr.px[-1, 0], tr.px[-1, 1], "o", color=colors(int(g) % 10), ms=3)
+    for g, (x, y) in enumerate(scene.destinations_px):
+        ax.plot(x, y, "*", color=colors(g % 10), ms=14, mec="k", clip_on=False)
+        ax.annotate(f"goal {g}", (x, y), textcoords="offset points", xytext=(5, 5), annotation_clip=False)
+    ax.set_xlim(0, 640)
+    ax.set_ylim(520, -180)
+    ax.set_xlabel("x = column (px)")
+    ax.set_ylabel("y = row (px)")
+    ax.set_title(f"{len(train_ids)} training pedestrians coloured by true goal")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path

@@ -1,0 +1,182 @@
+"""The ``crowdgp`` command: ``data``, ``fit``, ``predict``, ``reproduce``, ``benchmark``.
+
+Argument parsing lives here only; every subcommand calls library functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from crowdgp.config import Config, quick_config
+from crowdgp.errors import CrowdGPError
+
+REPORTS = Path("reports")
+
+
+def _load_config(args: argparse.Namespace) -> Config:
+    config = quick_config() if getattr(args, "quick", False) else Config()
+    if getattr(args, "config", None):
+        config = config.replace(**json.loads(Path(args.config).read_text()))
+    overrides = {}
+    for item in getattr(args, "set", None) or []:
+        if "=" not in item:
+            raise CrowdGPError(f"--set expects KEY=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            overrides[key] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[key] = value
+    if overrides:
+        overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        config = config.replace(**overrides)
+    return config
+
+
+def _scene(args, config):
+    from crowdgp.datapaths import locate_scene
+    from crowdgp.scene import read_scene
+
+    return read_scene(locate_scene(args.data), seconds_per_step=config.seconds_per_step)
+
+
+def _add_common(p: argparse.ArgumentParser, data: bool = True) -> None:
+    if data:
+        p.add_argument("--data", metavar="DIR", help="scene folder in the ewap layout (default: see README)")
+    p.add_argument("--config", metavar="JSON", help="JSON file of config overrides")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", help="override one config value (JSON value)")
+    p.add_argument("--quick", action="store_true", help="tiny configuration (smoke tests)")
+
+
+# --- data ----------------------------------------------------------------------------------------
+def cmd_data_fetch(args) -> int:
+    from crowdgp.fetch import fetch_scene
+
+    dest = fetch_scene(args.url, Path(args.dest) if args.dest else None, progress=not args.quiet)
+    print(f"ETH scene ready at {dest}")
+    return 0
+
+
+def cmd_data_info(args) -> int:
+    import numpy as np
+
+    from crowdgp.datapaths import locate_scene
+    from crowdgp.models.features import train_split, true_goals
+    from crowdgp.scene import read_scene
+
+    config = _load_config(args)
+    folder = locate_scene(args.data)
+    scene = read_scene(folder, seconds_per_step=config.seconds_per_step)
+    lengths = scene.present.sum(axis=0)
+    split = train_split(scene, config.num_train)
+    goals = true_goals(scene, split.train_ids, config.goal_heading_steps)
+    print(f"scene: {folder}")
+    print(f"observations: {int(scene.present.sum())}, pedestrians: {scene.num_peds}, frames: {len(scene.frames)} "
+          f"({scene.frames[0]}..{scene.frames[-1]})")
+    print(f"frames per step: {scene.frames_per_step}, seconds per step: {scene.seconds_per_step}")
+    print(f"mean track length: {lengths.mean():.1f} steps; max agents in one frame: {scene.present.sum(1).max()}")
+    print(f"destinations (px, x=col y=row): {np.round(scene.destinations_px, 1).tolist()}")
+    print(f"training: first {config.num_train} pedestrians, true goals per destination: "
+          f"{np.bincount(goals[goals >= 0], minlength=scene.num_goals).tolist()}; test part from frame {split.test_start_frame}")
+    print(f"data sha256: {scene.data_hash}")
+    return 0
+
+
+# --- fit -----------------------------------------------------------------------------------------
+def cmd_fit(args) -> int:
+    from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales, plot_training_tracks
+    from crowdgp.inference.training import train
+    from crowdgp.modelfile import save_model
+    from crowdgp.models.features import true_goals
+
+    config = _load_config(args)
+    if args.mean_function:
+        config = config.replace(mean_function=args.mean_function)
+    if args.prior:
+        config = config.replace(prior=args.prior)
+    scene = _scene(args, config)
+    print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior) on the first "
+          f"{config.num_train} pedestrians of {scene.source} ...", flush=True)
+    t0 = time.perf_counter()
+    trained = train(scene, config)
+    elapsed = time.perf_counter() - t0
+    print(hyperparameter_table(trained.fit, scene.destinations_px))
+    print(f"fit time: {elapsed:.2f} s (including JAX compilation)")
+    out = save_model(args.out, trained.fit, config, scene.data_hash, scene.destinations_px)
+    print(f"model written to {out}")
+    reports = Path(args.reports)
+    fig = plot_lengthscales(trained.fit, reports / "lengthscales.png", scene.destinations_px)
+    goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps)
+    tracks = plot_training_tracks(scene, trained.split.train_ids, goals, reports / "training_tracks.png")
+    print(f"figures: {fig}, {tracks}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="crowdgp",
+        description="Cooperative navigation in dense crowds: per-goal GP interaction models "
+        "(Vemula et al., ICRA 2017) as a Bayesian study.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="get and inspect scenes")
+    dsub = data.add_subparsers(dest="data_command", required=True)
+    fetch = dsub.add_parser("fetch", help="download the ETH scene (BIWI Walking Pedestrians) into the user cache")
+    fetch.add_argument("--url", help="archive URL (default: the config's fetch_url)")
+    fetch.add_argument("--dest", metavar="DIR", help="destination folder (default: the user cache)")
+    fetch.add_argument("--quiet", action="store_true")
+    fetch.set_defaults(func=cmd_data_fetch)
+    info = dsub.add_parser("info", help="summarise a scene")
+    _add_common(info)
+    info.set_defaults(func=cmd_data_info)
+
+    fit = sub.add_parser("fit", help="fit the per-goal GP interaction model (MAP / type-II ML)")
+    _add_common(fit)
+    fit.add_argument("--out", metavar="FILE", default="model.nc", help="model file to write (netCDF)")
+    fit.add_argument("--mean-function", choices=("zero", "constant"))
+    fit.add_argument("--prior", choices=("flat", "weak"), help="flat = type-II ML (the paper); weak = MAP")
+    fit.add_argument("--reports", metavar="DIR", default=str(REPORTS), help="folder for the figures")
+    fit.set_defaults(func=cmd_fit)
+
+    for name, fn_name, help_text in _LATER:
+        p = sub.add_parser(name, help=help_text)
+        _LATER_ARGS[name](p)
+        p.set_defaults(func=_lazy(fn_name))
+    return parser
+
+
+def _lazy(dotted: str):
+    def run(args):
+        module, _, attr = dotted.rpartition(".")
+        import importlib
+
+        return getattr(importlib.import_module(module), attr)(args)
+
+    return run
+
+
+_LATER: list[tuple[str, str, str]] = []
+_LATER_ARGS: dict = {}
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import crowdgp
+
+    crowdgp.enable_x64()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CrowdGPError as exc:
+        print(f"crowdgp: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,152 @@
+"""The fitted interaction model as an open, self-describing netCDF file (no pickle).
+
+Dims: ``goal``, ``axis`` (x, y), ``cell`` (M^2 grid cells, row-major over the image window),
+``distinct`` (distinct training grids, padded). Attributes carry the config (JSON), the data's
+SHA-256, the code version, the file format version and a SHA-256 over the stored arrays, so a
+truncated, tampered or incompatible file gets a clear :class:`~crowdgp.errors.ModelFileError`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+
+from crowdgp.atomic import atomic_path
+from crowdgp.config import Config
+from crowdgp.errors import ConfigError, ModelFileError
+from crowdgp.inference.map_fit import AXES, InteractionFit
+from crowdgp.models.gp import Collapsed, Hyper
+from crowdgp.provenance import stamp
+
+KIND = "crowdgp.interaction_model"
+FORMAT_VERSION = 1
+_HYPER = ("sigma_f", "lengthscale", "sigma_n", "mean")
+_DATA = ("inputs", "mean", "counts", "within_ss", "mask")
+
+
+def _content_hash(ds: xr.Dataset) -> str:
+    digest = hashlib.sha256()
+    for name in sorted(ds.data_vars):
+        arr = np.ascontiguousarray(ds[name].values)
+        digest.update(name.encode())
+        digest.update(str(arr.dtype).encode())
+        digest.update(str(arr.shape).encode())
+        digest.update(arr.tobytes())
+    return digest.hexdigest()
+
+
+def to_dataset(fit: InteractionFit, config: Config, data_hash: str, destinations_px) -> xr.Dataset:
+    gc = ("goal", "axis")
+    data_vars = {
+        "sigma_f": (gc, np.asarray(fit.hyper.sigma_f), {"units": "px/step", "long_name": "signal std (eq. 3)"}),
+        "lengthscale": (gc + ("cell",), np.asarray(fit.hyper.lengthscale), {"units": "neighbour count"}),
+        "sigma_n": (gc, np.asarray(fit.hyper.sigma_n), {"units": "px/step", "long_name": "noise std (eq. 3)"}),
+        "mean": (gc, np.asarray(fit.hyper.mean), {"units": "px/step"}),
+        "log_marginal": (gc, np.asarray(fit.log_marginal), {"long_name": "eq. 4 at the optimum"}),
+        "objective": (gc, np.asarray(fit.objective)),
+        "converged": (gc, np.asarray(fit.converged).astype(np.int8)),
+        "num_peds": (("goal",), np.asarray(fit.num_peds)),
+        "num_pairs": (("goal",), np.asarray(fit.num_pairs)),
+        "num_distinct": (("goal",), np.asarray(fit.num_distinct)),
+        "train_inputs": (gc + ("distinct", "cell"), np.asarray(fit.data.inputs)),
+        "train_mean": (gc + ("distinct",), np.asarray(fit.data.mean)),
+        "train_counts": (gc + ("distinct",), np.asarray(fit.data.counts)),
+        "train_within_ss": (gc + ("distinct",), np.asarray(fit.data.within_ss)),
+        "train_mask": (gc + ("distinct",), np.asarray(fit.data.mask).astype(np.int8)),
+    }
+    coords = {
+        "goal": np.arange(fit.num_goals),
+        "axis": list(AXES),
+        "cell": np.arange(fit.hyper.lengthscale.shape[-1]),
+        "goal_x_px": ("goal", np.asarray(destinations_px)[:, 0]),
+        "goal_y_px": ("goal", np.asarray(destinations_px)[:, 1]),
+    }
+    prov = stamp(config, data_hash)
+    ds = xr.Dataset(data_vars, coords=coords)
+    ds.attrs.update(
+        kind=KIND,
+        format_version=FORMAT_VERSION,
+        mean_function=fit.mean_function,
+        prior=fit.prior,
+        config=json.dumps(prov["config"], sort_keys=True),
+        data_sha256=data_hash,
+        code_version=prov["code_version"],
+        packages=json.dumps(prov["packages"], sort_keys=True),
+    )
+    ds.attrs["content_sha256"] = _content_hash(ds)
+    return ds
+
+
+def save_model(path: str | Path, fit: InteractionFit, config: Config, data_hash: str, destinations_px) -> Path:
+    """Write the model atomically to ``path`` (netCDF4 via h5netcdf)."""
+    path = Path(path)
+    ds = to_dataset(fit, config, data_hash, destinations_px)
+    with atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf")
+    return path
+
+
+class LoadedModel:
+    """A model file read back: the fit, its config, and the data hash it was trained on."""
+
+    def __init__(self, fit: InteractionFit, config: Config, data_hash: str, code_version: str,
+                 destinations_px: np.ndarray):
+        self.fit = fit
+        self.config = config
+        self.data_hash = data_hash
+        self.code_version = code_version
+        self.destinations_px = destinations_px
+
+
+def load_model(path: str | Path) -> LoadedModel:
+    """Read a model file; a clear :class:`ModelFileError` if it is not a whole crowdgp model."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: model file does not exist")
+    try:
+        with xr.open_dataset(path, engine="h5netcdf") as handle:
+            ds = handle.load()
+    except Exception as exc:  # h5py/xarray raise many types for a broken file
+        raise ModelFileError(f"{path}: not a readable netCDF model file ({type(exc).__name__}: {exc})") from None
+    if ds.attrs.get("kind") != KIND:
+        raise ModelFileError(f"{path}: not a crowdgp interaction model (kind={ds.attrs.get('kind')!r})")
+    version = int(ds.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{path}: model format version {version}, this crowdgp reads version {FORMAT_VERSION}; refit it"
+        )
+    stored = ds.attrs.get("content_sha256")
+    if stored != _content_hash(ds):
+        raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
+    try:
+        config = Config.from_json(ds.attrs["config"])
+    except (KeyError, ConfigError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    j = jnp.asarray
+    hyper = Hyper(*(j(ds[name].values) for name in _HYPER))
+    data = Collapsed(
+        inputs=j(ds["train_inputs"].values),
+        mean=j(ds["train_mean"].values),
+        counts=j(ds["train_counts"].values),
+        within_ss=j(ds["train_within_ss"].values),
+        mask=j(ds["train_mask"].values.astype(bool)),
+    )
+    fit = InteractionFit(
+        hyper=hyper,
+        data=data,
+        log_marginal=ds["log_marginal"].values,
+        objective=ds["objective"].values,
+        converged=ds["converged"].values.astype(bool),
+        num_peds=ds["num_peds"].values,
+        num_pairs=ds["num_pairs"].values,
+        num_distinct=ds["num_distinct"].values,
+        mean_function=str(ds.attrs["mean_function"]),
+        prior=str(ds.attrs["prior"]),
+    )
+    dest = np.stack([ds["goal_x_px"].values, ds["goal_y_px"].values], axis=1)
+    return LoadedModel(fit, config, str(ds.attrs["data_sha256"]), str(ds.attrs["code_version"]), dest)

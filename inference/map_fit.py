@@ -1,0 +1,198 @@
+"""MAP / type-II maximum-likelihood fit of the 2G interaction GPs (Vemula et al. 2017, Sec. IV-C).
+
+The objective is the NumPyro model's own log joint density (:mod:`crowdgp.models.interaction`),
+evaluated with ``numpyro.infer.util.log_density``: log marginal likelihood (eq. 4) plus log prior
+(zero with ``prior="flat"``, the paper's type-II ML). Each GP is optimised on its own (the joint
+objective is a sum of independent terms) over log-hyperparameters with scipy's L-BFGS-B on the
+jitted JAX value and gradient, within the config's bounds; ``map_restarts`` extra starts from
+jittered points, the best optimum kept. (``jax.scipy.optimize.minimize`` BFGS was seen to stop
+early on this problem; L-BFGS-B with bounds does not.)
+
+The MAP is the mode of the density over the natural parameters (sigma_f, lengthscales, sigma_n,
+mean); the log transform is only the optimiser's coordinates (no Jacobian is added).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+from numpyro.infer.util import log_density
+
+from crowdgp.config import Config
+from crowdgp.models.features import GoalData
+from crowdgp.models.gp import Collapsed, Hyper, collapse
+from crowdgp.models.interaction import interaction_model
+
+AXES = ("x", "y")
+
+
+class InteractionFit(NamedTuple):
+    """The fitted local interaction model.
+
+    Attributes:
+        hyper: :class:`Hyper` with arrays of batch shape ``(G, 2)`` (lengthscale ``(G, 2, M^2)``).
+        data: the collapsed training pairs, batch ``(G, 2)`` (kept for conditioning on training
+            pairs and for the learned-behaviour figure).
+        log_marginal: ``(G, 2)`` eq. 4 at the optimum. objective: ``(G, 2)`` log joint optimum.
+        converged: ``(G, 2)`` bool, L-BFGS-B reported success.
+        num_peds: ``(G,)`` training pedestrians per goal. num_pairs: ``(G,)``.
+        num_distinct: ``(G,)`` distinct occupancy grids per goal.
+        mean_function, prior: the model options fitted.
+    """
+
+    hyper: Hyper
+    data: Collapsed
+    log_marginal: NDArray[np.float64]
+    objective: NDArray[np.float64]
+    converged: NDArray[np.bool_]
+    num_peds: NDArray[np.int64]
+    num_pairs: NDArray[np.int64]
+    num_distinct: NDArray[np.int64]
+    mean_function: str
+    prior: str
+
+    @property
+    def num_goals(self) -> int:
+        return int(self.log_marginal.shape[0])
+
+
+def collapse_goal_data(goal_data: GoalData) -> Collapsed:
+    """Collapse every goal's pairs per axis and stack to batch ``(G, 2)``, padded to one size."""
+    sizes = [len(np.unique(p.grids, axis=0)) for p in goal_data.pairs]
+    size = max(sizes)
+    per_goal = [
+        [collapse(p.grids, p.velocities[:, a], size) for a in range(2)] for p in goal_data.pairs
+    ]
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *[jax.tree.map(lambda *ys: jnp.stack(ys), *g) for g in per_goal])
+
+
+def _unpack(u, num_cells: int, mean_function: str):
+    sites = {
+        "sigma_f": jnp.exp(u[0]).reshape(1, 1),
+        "lengthscale": jnp.exp(u[1 : 1 + num_cells]).reshape(1, 1, num_cells),
+        "sigma_n": jnp.exp(u[1 + num_cells]).reshape(1, 1),
+    }
+    if mean_function == "constant":
+        sites["mean"] = u[2 + num_cells].reshape(1, 1)
+    return sites
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "prior", "jitter"))
+def _neg_log_joint(u, data_one: Collapsed, mean_function: str, prior: str, jitter: float):
+    num_cells = data_one.inputs.shape[-1]
+    params = _unpack(u, num_cells, mean_function)
+    kwargs = dict(mean_function=mean_function, prior=prior, jitter=jitter)
+    logp, _ = log_density(interaction_model, (data_one,), kwargs, params)
+    return -logp
+
+
+_value_and_grad = jax.jit(
+    jax.value_and_grad(_neg_log_joint), static_argnames=("mean_function", "prior", "jitter")
+)
+
+
+def log_marginal(hyper: Hyper, data: Collapsed, jitter: float) -> NDArray[np.float64]:
+    """Eq. 4 of every GP: batch ``(G, 2)``."""
+    from crowdgp.models.gp import log_marginal_collapsed
+
+    fn = jax.vmap(jax.vmap(lambda h, d: log_marginal_collapsed(h, d, jitter)))
+    return np.asarray(fn(hyper, data))
+
+
+def _initial_point(data_one: Collapsed, num_cells: int, mean_function: str) -> NDArray:
+    counts = np.asarray(data_one.counts).ravel()
+    means = np.asarray(data_one.mean).ravel()
+    mask = np.asarray(data_one.mask).ravel()
+    w = counts[mask]
+    mu = float(np.sum(w * means[mask]) / np.sum(w))
+    ss = float(np.sum(np.asarray(data_one.within_ss)) + np.sum(w * (means[mask] - mu) ** 2))
+    std = max(np.sqrt(ss / np.sum(w)), 1e-2)
+    u = [np.log(std), *np.full(num_cells, np.log(2.0)), np.log(std / 2.0)]
+    if mean_function == "constant":
+        u.append(mu)
+    return np.asarray(u, dtype=np.float64)
+
+
+def _bounds(config: Config, num_cells: int, mean_function: str) -> list[tuple[float, float]]:
+    lb = [tuple(np.log(config.sigma_f_bounds))]
+    lb += [tuple(np.log(config.lengthscale_bounds))] * num_cells
+    lb += [tuple(np.log(config.sigma_n_bounds))]
+    if mean_function == "constant":
+        lb += [(-1e3, 1e3)]
+    return lb
+
+
+def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tuple[NDArray, float, bool]:
+    """Optimise one GP; ``data_one`` has batch ``(1, 1)``. Returns (log-params, objective, ok)."""
+    num_cells = data_one.inputs.shape[-1]
+    mf, prior, jitter = config.mean_function, config.prior, config.jitter
+    bounds = _bounds(config, num_cells, mf)
+    lo = np.array([b[0] for b in bounds])
+    hi = np.array([b[1] for b in bounds])
+
+    def fun(u):
+        val, grad = _value_and_grad(jnp.asarray(u), data_one, mf, prior, jitter)
+        val = float(val)
+        if not np.isfinite(val):
+            return 1e30, np.zeros_like(u)
+        return val, np.asarray(grad, dtype=np.float64)
+
+    u0 = _initial_point(data_one, num_cells, mf)
+    starts = [u0] + [
+        np.clip(u0 + rng.normal(0.0, 1.0, size=u0.shape), lo, hi) for _ in range(config.map_restarts)
+    ]
+    best = None
+    for start in starts:
+        res = scipy.optimize.minimize(
+            fun, start, jac=True, method="L-BFGS-B", bounds=bounds,
+            options={"maxiter": 2000, "maxfun": 4000, "ftol": 1e-12, "gtol": 1e-7},
+        )
+        if best is None or res.fun < best.fun:
+            best = res
+    return best.x, float(best.fun), bool(best.success)
+
+
+def fit_map(goal_data: GoalData, config: Config) -> InteractionFit:
+    """Fit all 2G GPs by MAP (type-II ML with ``config.prior == "flat"``).
+
+    Args:
+        goal_data: training pairs by true goal (:func:`crowdgp.models.features.pairs_by_goal`).
+        config: model options (mean function, prior, bounds, restarts, jitter, seed).
+    """
+    data = collapse_goal_data(goal_data)
+    num_goals = data.inputs.shape[0]
+    num_cells = data.inputs.shape[-1]
+    rng = np.random.default_rng(config.map_seed)
+    us = np.zeros((num_goals, 2, num_cells + 3))
+    obj = np.zeros((num_goals, 2))
+    ok = np.zeros((num_goals, 2), bool)
+    for g in range(num_goals):
+        for a in range(2):
+            one = jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], data)
+            u, f, success = fit_one(one, config, rng)
+            us[g, a, : len(u)] = u
+            obj[g, a], ok[g, a] = -f, success
+    hyper = Hyper(
+        sigma_f=jnp.exp(us[..., 0]),
+        lengthscale=jnp.exp(us[..., 1 : 1 + num_cells]),
+        sigma_n=jnp.exp(us[..., 1 + num_cells]),
+        mean=jnp.asarray(us[..., 2 + num_cells]) if config.mean_function == "constant" else jnp.zeros((num_goals, 2)),
+    )
+    return InteractionFit(
+        hyper=hyper,
+        data=data,
+        log_marginal=log_marginal(hyper, data, config.jitter),
+        objective=obj,
+        converged=ok,
+        num_peds=np.asarray(goal_data.num_peds),
+        num_pairs=np.asarray([len(p.velocities) for p in goal_data.pairs]),
+        num_distinct=np.asarray([len(np.unique(p.grids, axis=0)) for p in goal_data.pairs]),
+        mean_function=config.mean_function,
+        prior=config.prior,
+    )

@@ -1,0 +1,211 @@
+"""GP algebra of the interaction model: marginal likelihood (eq. 4), conditioning, prediction.
+
+Written for one GP (one goal, one axis); callers ``vmap`` over goals, axes and agents.
+
+Exact collapse of repeated inputs
+---------------------------------
+Occupancy grids are small integer counts that repeat a lot (ETH, first 50 pedestrians: 1109 pairs,
+191 distinct grids). With independent Gaussian noise, ``n_k`` observations ``y_ki`` at the same
+input ``u_k`` carry the same information about ``f`` as their mean ``ybar_k`` observed with noise
+``sigma_n^2 / n_k``; the rest is a within-group term that does not involve the kernel:
+
+    log N(y | m, K + s^2 I) = log N(ybar | m, K_uu + s^2 diag(1/n))
+                              + sum_k [ -(n_k - 1)/2 log(2 pi s^2) - 1/2 log n_k - S_k / (2 s^2) ]
+
+with ``S_k = sum_i (y_ki - ybar_k)^2``. This is an identity, not an approximation (tested against
+the dense computation and scikit-learn). Predictions from the collapsed data are identical too.
+
+Masks
+-----
+Arrays are padded to fixed sizes so that ``jit``/``vmap`` do not recompile; padded entries carry
+``mask = False``. A padded entry gets a unit diagonal and no covariance with anything, and its
+contribution ``-1/2 log(2 pi)`` to the log-density is removed, so padding changes nothing.
+
+Numerics: float64; ``jitter`` is added to the noise variance of every observation (so the dense and
+collapsed forms stay identical); raise it if a Cholesky factorisation returns NaN.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.scipy.linalg import cho_solve, solve_triangular
+from jax.typing import ArrayLike
+from numpy.typing import NDArray
+
+from crowdgp.models.kernels import se_ard_matrix
+
+LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class Hyper(NamedTuple):
+    """Hyperparameters of one GP (eq. 3) plus its constant mean.
+
+    Attributes:
+        sigma_f: signal standard deviation, px/step.
+        lengthscale: ``(D,)`` one per grid cell, in neighbour counts.
+        sigma_n: noise standard deviation, px/step.
+        mean: constant mean, px/step (0 for the paper-literal zero mean).
+    """
+
+    sigma_f: Array
+    lengthscale: Array
+    sigma_n: Array
+    mean: Array
+
+
+class Collapsed(NamedTuple):
+    """Training data of one GP with repeated inputs collapsed (padded to a fixed size).
+
+    Attributes:
+        inputs: ``(U, D)`` distinct inputs. mean: ``(U,)`` mean target per input.
+        counts: ``(U,)`` observations per input (0 on padding). within_ss: ``(U,)`` S_k.
+        mask: ``(U,)`` bool, real entries.
+    """
+
+    inputs: Array
+    mean: Array
+    counts: Array
+    within_ss: Array
+    mask: Array
+
+
+def collapse(inputs: NDArray, targets: NDArray, size: int | None = None) -> Collapsed:
+    """Group identical rows of ``inputs`` ``(n, D)``; targets ``(n,)``; pad to ``size`` rows."""
+    inputs = np.asarray(inputs, dtype=np.float64)
+    targets = np.asarray(targets, dtype=np.float64)
+    if inputs.ndim != 2 or targets.shape != (inputs.shape[0],):
+        raise ValueError(f"expected inputs (n, D) and targets (n,), got {inputs.shape}, {targets.shape}")
+    uniq, inverse, counts = np.unique(inputs, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.bincount(inverse, weights=targets, minlength=len(uniq))
+    mean = sums / counts
+    ss = np.bincount(inverse, weights=(targets - mean[inverse]) ** 2, minlength=len(uniq))
+    u = len(uniq)
+    size = u if size is None else size
+    if size < u:
+        raise ValueError(f"pad size {size} is smaller than the {u} distinct inputs")
+    pad = size - u
+
+    def p(a, fill=0.0):
+        return np.concatenate([a, np.full((pad,) + a.shape[1:], fill, dtype=a.dtype)])
+
+    return Collapsed(
+        inputs=jnp.asarray(p(uniq)),
+        mean=jnp.asarray(p(mean)),
+        counts=jnp.asarray(p(counts.astype(np.float64))),
+        within_ss=jnp.asarray(p(ss)),
+        mask=jnp.asarray(p(np.ones(u, bool), False)),
+    )
+
+
+def masked_cov(hyper: Hyper, x: Array, noise_var: Array, mask: Array, jitter: float) -> Array:
+    k = se_ard_matrix(x, x, hyper.sigma_f, hyper.lengthscale)
+    mm = mask[:, None] & mask[None, :]
+    k = jnp.where(mm, k, 0.0)
+    diag = jnp.where(mask, noise_var + jitter, 1.0)
+    return k + jnp.diag(diag)
+
+
+def mvn_log_density(
+    hyper: Hyper, x: ArrayLike, y: ArrayLike, noise_var: ArrayLike, mask: ArrayLike, jitter: float
+) -> Array:
+    """``log N(y | mean, K(x, x) + diag(noise_var + jitter))`` over the masked entries.
+
+    Args:
+        x: ``(n, D)``. y: ``(n,)``. noise_var: ``(n,)`` per-observation noise variance.
+        mask: ``(n,)`` bool.
+
+    Returns:
+        scalar; ``-inf`` instead of NaN when the factorisation fails.
+    """
+    x, y, mask = jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask)
+    cov = masked_cov(hyper, x, jnp.asarray(noise_var), mask, jitter)
+    r = jnp.where(mask, y - hyper.mean, 0.0)
+    chol = jnp.linalg.cholesky(cov)
+    z = solve_triangular(chol, r, lower=True)
+    n = jnp.sum(mask)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))  # padded diagonal entries are 1
+    val = -0.5 * jnp.dot(z, z) - 0.5 * logdet - 0.5 * n * LOG_2PI
+    return jnp.where(jnp.isfinite(val), val, -jnp.inf)
+
+
+def log_marginal_dense(hyper: Hyper, x: ArrayLike, y: ArrayLike, mask: ArrayLike, jitter: float) -> Array:
+    """Eq. 4 on the raw pairs: ``log N(y | mean, K + (sigma_n^2 + jitter) I)``; shapes as above."""
+    noise = jnp.full(jnp.shape(y), hyper.sigma_n**2)
+    return mvn_log_density(hyper, x, y, noise, mask, jitter)
+
+
+def within_group_log_density(hyper: Hyper, data: Collapsed, jitter: float) -> Array:
+    """The kernel-free part of the collapsed marginal likelihood (see module docstring)."""
+    s2 = hyper.sigma_n**2 + jitter
+    n = jnp.where(data.mask, data.counts, 1.0)
+    term = -0.5 * (n - 1.0) * (LOG_2PI + jnp.log(s2)) - 0.5 * jnp.log(n) - data.within_ss / (2.0 * s2)
+    return jnp.sum(jnp.where(data.mask, term, 0.0))
+
+
+def collapsed_noise(hyper: Hyper, data: Collapsed) -> Array:
+    """Per-distinct-input noise variance ``sigma_n^2 / n_k`` ``(U,)`` (padding: 1)."""
+    return jnp.where(data.mask, hyper.sigma_n**2 / jnp.where(data.mask, data.counts, 1.0), 1.0)
+
+
+def log_marginal_collapsed(hyper: Hyper, data: Collapsed, jitter: float) -> Array:
+    """Eq. 4 computed on collapsed data; equal to :func:`log_marginal_dense` on the raw pairs.
+
+    The jitter is part of each raw observation's noise, so after collapsing it is ``jitter/n_k``.
+    """
+    n = jnp.where(data.mask, data.counts, 1.0)
+    noise = collapsed_noise(hyper, data) + jitter / n - jitter
+    between = mvn_log_density(hyper, data.inputs, data.mean, noise, data.mask, jitter)
+    return between + within_group_log_density(hyper, data, jitter)
+
+
+class Posterior(NamedTuple):
+    """A GP conditioned on (masked) observations; enough to predict at new inputs.
+
+    Attributes:
+        hyper: the hyperparameters. inputs: ``(n, D)``. mask: ``(n,)``.
+        chol: ``(n, n)`` lower Cholesky factor of ``K + diag(noise)``.
+        alpha: ``(n,)`` ``(K + diag(noise))^-1 (y - mean)`` (zero on padding).
+    """
+
+    hyper: Hyper
+    inputs: Array
+    mask: Array
+    chol: Array
+    alpha: Array
+
+
+def condition(
+    hyper: Hyper, x: ArrayLike, y: ArrayLike, noise_var: ArrayLike, mask: ArrayLike, jitter: float
+) -> Posterior:
+    """Condition one GP on observations ``y (n,)`` at ``x (n, D)`` with noise ``noise_var (n,)``."""
+    x, y, mask = jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask)
+    cov = masked_cov(hyper, x, jnp.asarray(noise_var), mask, jitter)
+    chol = jnp.linalg.cholesky(cov)
+    r = jnp.where(mask, y - hyper.mean, 0.0)
+    alpha = jnp.where(mask, cho_solve((chol, True), r), 0.0)
+    return Posterior(hyper, x, mask, chol, alpha)
+
+
+def predict_one(post: Posterior, x_star: ArrayLike) -> tuple[Array, Array]:
+    """Predictive mean and variance of the latent ``f(x*)`` at one input ``(D,)`` (no noise).
+
+    The noisy velocity's variance is ``var + sigma_n^2`` (see the rollout).
+    """
+    x_star = jnp.asarray(x_star)[None, :]
+    ks = se_ard_matrix(post.inputs, x_star, post.hyper.sigma_f, post.hyper.lengthscale)[:, 0]
+    ks = jnp.where(post.mask, ks, 0.0)
+    mean = post.hyper.mean + jnp.dot(ks, post.alpha)
+    v = solve_triangular(post.chol, ks, lower=True)
+    var = post.hyper.sigma_f**2 - jnp.dot(v, v)
+    return mean, jnp.maximum(var, 0.0)
+
+
+def predict(post: Posterior, x_star: ArrayLike) -> tuple[Array, Array]:
+    """Predictive mean and variance of ``f`` at inputs ``(m, D)`` -> ``(m,)``, ``(m,)``."""
+    return jax.vmap(predict_one, in_axes=(None, 0))(post, jnp.asarray(x_star))

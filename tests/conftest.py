@@ -1,0 +1,33 @@
+"""Test setup: JAX on the CPU in float64; the scene folder beside the repository."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED_SCENE = REPO.parent / "shared" / "data" / "ewap" / "seq_eth"
+
+
+@pytest.fixture(scope="session")
+def eth_dir() -> Path:
+    """The real ETH scene (read-only); tests that need it skip loudly when it is absent."""
+    path = Path(os.environ.get("CROWDGP_DATA", SHARED_SCENE))
+    if not (path / "obsmat.txt").is_file():
+        pytest.skip(f"ETH scene not found at {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def eth_scene(eth_dir):
+    from crowdgp.scene import read_scene
+
+    return read_scene(eth_dir)
