@@ -262,7 +262,7 @@ def full_frames(scene: Scene, config: Config) -> NDArray[np.int64]:
     has a future."""
     start = scene.frame_index(train_split(scene, config.num_train).test_start_frame)
     out = []
-    for fi in range(max(start, 1), len(scene.frames)):
+    for fi in range(max(start, 1), len(scene.frames), config.full_frame_stride):
         cols = np.flatnonzero(scene.present[fi] & scene.present[fi - 1])
         if any(len(future_px(scene, c, fi, 1)) for c in cols):
             out.append(fi)

@@ -120,9 +120,10 @@ def maximal_windows(present: NDArray[np.bool_], size: int) -> list[tuple[int, in
 
 
 def candidate_windows(
-    scene: Scene, config: Config, *, min_frames: int = MIN_SCENARIO_FRAMES
+    scene: Scene, config: Config, *, min_frames: int | None = None
 ) -> list[Window]:
     """Every candidate window of the test part (rules 1-4 of the module docstring)."""
+    min_frames = config.scenario_min_frames if min_frames is None else min_frames
     start = scene.frame_index(train_split(scene, config.num_train).test_start_frame)
     goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
     out = []
@@ -139,13 +140,14 @@ def candidate_windows(
 
 
 def select_scenarios(
-    scene: Scene, config: Config, *, min_frames: int = MIN_SCENARIO_FRAMES
+    scene: Scene, config: Config, *, min_frames: int | None = None
 ) -> list[Scenario]:
     """The ``config.num_scenarios`` densest non-overlapping candidates, in time order.
 
     Raises:
         DataError: fewer non-overlapping candidates than ``num_scenarios``.
     """
+    min_frames = config.scenario_min_frames if min_frames is None else min_frames
     cands = sorted(
         candidate_windows(scene, config, min_frames=min_frames), key=lambda w: (-w.density, w.lo)
     )

@@ -160,8 +160,33 @@ def _lazy(dotted: str):
     return run
 
 
-_LATER: list[tuple[str, str, str]] = []
-_LATER_ARGS: dict = {}
+def _predict_args(p):
+    _add_common(p)
+    p.add_argument("--model", metavar="FILE", help="model file from `crowdgp fit` (default: fit first)")
+    p.add_argument("--frame", type=int, required=True, help="prediction frame t")
+    p.add_argument("--horizon", type=int, default=20, help="steps to predict (default 20)")
+    p.add_argument("--robot", type=int, help="id of the pedestrian who is the robot")
+    p.add_argument("--robot-goal", type=int, help="the robot's destination index (0-based row of destinations.txt)")
+    p.add_argument("--samples", type=int, help="Monte Carlo samples S (default: config, 100)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--grid-mode", choices=("mean", "per_sample", "frozen"), default="mean")
+    p.add_argument("--out", metavar="FILE", default="prediction.nc", help="netCDF output")
+    p.add_argument("--figure", metavar="FILE", help="figure path (default: beside --out, .png)")
+
+
+def _reproduce_args(p):
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "reproduction"), help="output folder")
+    p.add_argument("--methods", nargs="+", help="methods to evaluate (default: all)")
+    p.add_argument("--protocols", nargs="+", choices=("paper", "full"), default=["paper", "full"])
+    p.add_argument("--no-progress", action="store_true")
+
+
+_LATER: list[tuple[str, str, str]] = [
+    ("reproduce", "crowdgp.commands.cmd_reproduce", "fit, evaluate every method on both protocols, write Table I"),
+    ("predict", "crowdgp.commands.cmd_predict", "goal posteriors and joint trajectory samples at one frame"),
+]
+_LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args}
 
 
 def main(argv: list[str] | None = None) -> int:

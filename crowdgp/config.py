@@ -71,6 +71,10 @@ class Config:
     conditioning: str = "own"
     #: fewer observed pairs than this: the goal posterior is the prior (said so in the result)
     min_pairs_for_goal: int = 1
+    #: each agent's GP is conditioned on (and its goal inferred from) at most its latest this many
+    #: observed pairs (64 steps = 25.6 s; on ETH 3 of 360 tracks are longer). Bounds the shapes
+    #: the jitted simulator compiles for.
+    max_pairs: int = 64
     predict_seed: int = 0
 
     # --- IGP baseline (Trautman & Krause 2010, the paper's variant) ----------------------------
@@ -83,6 +87,11 @@ class Config:
     # --- evaluation protocol (Sec. V) ---------------------------------------------------------
     scenario_size: int = 11
     num_scenarios: int = 5
+    #: a scenario lasts at least this many frames (without it the densest "scenarios" are single
+    #: frames and each robot gets one prediction time)
+    scenario_min_frames: int = 10
+    #: ``full`` protocol: predict at every k-th test frame (1 = every frame)
+    full_frame_stride: int = 1
     collision_radius_m: float = 0.2
     bootstrap_samples: int = 1000
     bootstrap_seed: int = 0
@@ -109,6 +118,7 @@ class Config:
         if list(self.horizons) != sorted(set(self.horizons)):
             raise ConfigError(f"horizons must be strictly increasing, got {self.horizons}")
         _nonneg_int("min_pairs_for_goal", self.min_pairs_for_goal)
+        _positive_int("max_pairs", self.max_pairs)
         if not 0.0 <= self.igp_alpha < 1.0:
             raise ConfigError(f"igp_alpha must be in [0, 1), got {self.igp_alpha}")
         _positive("igp_h_px", self.igp_h_px)
@@ -117,6 +127,8 @@ class Config:
         if self.scenario_size < 2:
             raise ConfigError(f"scenario_size must be >= 2, got {self.scenario_size}")
         _positive_int("num_scenarios", self.num_scenarios)
+        _positive_int("scenario_min_frames", self.scenario_min_frames)
+        _positive_int("full_frame_stride", self.full_frame_stride)
         _positive("collision_radius_m", self.collision_radius_m)
         _positive_int("bootstrap_samples", self.bootstrap_samples)
 
@@ -167,13 +179,12 @@ class Config:
 def quick_config() -> Config:
     """A tiny configuration for smoke tests and ``--quick`` runs (minutes -> seconds)."""
     return Config(
-        num_train=20,
         num_samples=16,
         horizons=(1, 2, 5),
         map_restarts=0,
         igp_samples=16,
         num_scenarios=2,
-        scenario_size=6,
+        full_frame_stride=40,
         bootstrap_samples=50,
     )
 

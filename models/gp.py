@@ -171,6 +171,8 @@ class Posterior(NamedTuple):
         hyper: the hyperparameters. inputs: ``(n, D)``. mask: ``(n,)``.
         chol: ``(n, n)`` lower Cholesky factor of ``K + diag(noise)``.
         alpha: ``(n,)`` ``(K + diag(noise))^-1 (y - mean)`` (zero on padding).
+        inverse: ``(n, n)`` ``(K + diag(noise))^-1`` (zero rows/columns on padding): prediction
+            then needs matrix-vector products only, which batch well on every backend.
     """
 
     hyper: Hyper
@@ -178,6 +180,7 @@ class Posterior(NamedTuple):
     mask: Array
     chol: Array
     alpha: Array
+    inverse: Array
 
 
 def condition(
@@ -189,7 +192,9 @@ def condition(
     chol = jnp.linalg.cholesky(cov)
     r = jnp.where(mask, y - hyper.mean, 0.0)
     alpha = jnp.where(mask, cho_solve((chol, True), r), 0.0)
-    return Posterior(hyper, x, mask, chol, alpha)
+    mm = mask[:, None] & mask[None, :]
+    inverse = jnp.where(mm, cho_solve((chol, True), jnp.eye(x.shape[0], dtype=cov.dtype)), 0.0)
+    return Posterior(hyper, x, mask, chol, alpha, inverse)
 
 
 def predict_one(post: Posterior, x_star: ArrayLike) -> tuple[Array, Array]:
@@ -201,8 +206,7 @@ def predict_one(post: Posterior, x_star: ArrayLike) -> tuple[Array, Array]:
     ks = se_ard_matrix(post.inputs, x_star, post.hyper.sigma_f, post.hyper.lengthscale)[:, 0]
     ks = jnp.where(post.mask, ks, 0.0)
     mean = post.hyper.mean + jnp.dot(ks, post.alpha)
-    v = solve_triangular(post.chol, ks, lower=True)
-    var = post.hyper.sigma_f**2 - jnp.dot(v, v)
+    var = post.hyper.sigma_f**2 - jnp.dot(ks, post.inverse @ ks)
     return mean, jnp.maximum(var, 0.0)
 
 

@@ -89,3 +89,27 @@ def frame_grids(
 def scene_grids(positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float) -> Array:
     """Grids of every agent at every frame: ``(F, P, 2)``, ``(F, P)`` -> ``(F, P, M*M)``."""
     return jax.vmap(lambda x, m: frame_grids(x, m, grid_size, window_px))(positions, present)
+
+
+def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
+    """NumPy twin of :func:`frame_grids` for many frames at once, without compilation.
+
+    Used for observed (variable-shape) data, where a jitted function would recompile for every
+    crowd size. Args: positions ``(..., K, 2)`` pixels; present ``(..., K)`` bool. Returns
+    ``(..., K, M*M)`` float counts; identical to the JAX version (tested).
+    """
+    import numpy as np
+
+    positions = np.asarray(positions, dtype=np.float64)
+    present = np.asarray(present, dtype=bool)
+    cell = window_px / grid_size
+    offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
+    with np.errstate(invalid="ignore"):
+        ab = np.floor((offset + window_px / 2.0) / cell)
+    inside = np.all((ab >= 0) & (ab < grid_size), axis=-1)
+    k = positions.shape[-2]
+    valid = inside & present[..., None, :] & present[..., :, None] & ~np.eye(k, dtype=bool)
+    valid &= np.all(np.isfinite(offset), axis=-1)
+    index = np.where(valid, ab[..., 0] + grid_size * ab[..., 1], 0).astype(np.int64)
+    onehot = (index[..., None] == np.arange(grid_size * grid_size)) & valid[..., None]
+    return onehot.sum(axis=-2).astype(np.float64)

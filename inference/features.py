@@ -1,0 +1,112 @@
+"""What the interaction model reads from a :class:`~crowdgp.inference.crowd.Crowd` (no future).
+
+For each agent of the crowd: its observed pairs ``(O_s, v_s)`` for steps ``s <= t-1``
+(``v_s = z_{s+1} - z_s``, so they use positions up to ``t`` only), its position ``z_t`` and grid
+``O_t``. Past grids count every agent the crowd's universe observed at that frame (predicted
+agents and the others). ``O_t`` counts every agent observed at ``t``.
+
+Arrays are padded (agents to the next power of two, at least 4; pairs to 16 or ``max_pairs``) so
+that the jitted simulator compiles for a few shapes only; padded agents have ``agent_mask = False`` and sit far
+away, padded pairs have ``pair_mask = False``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from crowdgp.inference.crowd import Crowd
+from crowdgp.models.grids import frame_grids_numpy
+
+FAR_AWAY = 1e7  # px: padded agents sit here, outside every window
+
+
+class CrowdFeatures(NamedTuple):
+    """Padded model inputs of one crowd.
+
+    Attributes:
+        pair_grids: ``(N, P, M^2)`` observed grids O_s. pair_velocities: ``(N, P, 2)`` px/step.
+        pair_mask: ``(N, P)`` bool.
+        current: ``(N, 2)`` z_t, pixels. grid_now: ``(N, M^2)`` O_t.
+        agent_mask: ``(N,)`` bool, real agents.
+        known_goal: ``(N,)`` int, the goal index of an agent whose goal is known (the robot), -1
+            otherwise.
+        goal_prior: ``(N, G)`` prior over goals (uniform by default; one-hot for the robot).
+        num_agents: real agents (the first ``num_agents`` rows).
+    """
+
+    pair_grids: NDArray[np.float64]
+    pair_velocities: NDArray[np.float64]
+    pair_mask: NDArray[np.bool_]
+    current: NDArray[np.float64]
+    grid_now: NDArray[np.float64]
+    agent_mask: NDArray[np.bool_]
+    known_goal: NDArray[np.int64]
+    goal_prior: NDArray[np.float64]
+    num_agents: int
+
+
+def pair_bucket(n: int, max_pairs: int) -> int:
+    """Padded pair count: 16 or ``max_pairs`` (two shapes to compile for)."""
+    return min(16, max_pairs) if n <= 16 else max_pairs
+
+
+def bucket(n: int, minimum: int) -> int:
+    """The padded size of ``n``: the next power of two, at least ``minimum``."""
+    return max(minimum, 1 << max(0, int(n) - 1).bit_length())
+
+
+def crowd_features(
+    crowd: Crowd,
+    grid_size: int,
+    window_px: float,
+    *,
+    goal_prior: NDArray | None = None,
+    max_pairs: int = 64,
+    min_agents: int = 4,
+) -> CrowdFeatures:
+    """Observed pairs and current state of every agent of ``crowd`` (see module docstring)."""
+    n, t_len, _ = crowd.history_px.shape
+    g = len(crowd.destinations_px)
+    # all agents of the universe at each history step: predicted first, then the others
+    pos = np.concatenate([crowd.history_px, crowd.others_px], axis=0)  # (N+K, T, 2)
+    obs = np.concatenate([crowd.observed, crowd.others_observed], axis=0)
+    pos_t = np.transpose(np.where(obs[..., None], pos, 0.0), (1, 0, 2))  # (T, N+K, 2)
+    grids = frame_grids_numpy(pos_t, obs.T, grid_size, window_px)
+    grids = np.transpose(grids[:, :n], (1, 0, 2))  # (N, T, D)
+
+    pair_ok = crowd.observed[:, :-1] & crowd.observed[:, 1:]  # (N, T-1)
+    vel = np.diff(np.where(crowd.observed[..., None], crowd.history_px, 0.0), axis=1)
+    # each agent's latest (at most max_pairs) pairs, packed to the front of its row
+    counts = np.minimum(pair_ok.sum(axis=1), max_pairs)
+    p_real = int(counts.max()) if n else 0
+    p_pad = pair_bucket(p_real, max_pairs)
+    n_pad = bucket(n, min_agents)
+    d = grid_size * grid_size
+    pair_grids = np.zeros((n_pad, p_pad, d))
+    pair_vel = np.zeros((n_pad, p_pad, 2))
+    pair_mask = np.zeros((n_pad, p_pad), bool)
+    for i in range(n):
+        cols = np.flatnonzero(pair_ok[i])[-max_pairs:] if counts[i] else np.zeros(0, int)
+        pair_grids[i, : len(cols)] = grids[i, cols]
+        pair_vel[i, : len(cols)] = vel[i, cols]
+        pair_mask[i, : len(cols)] = True
+
+    current = np.full((n_pad, 2), FAR_AWAY)
+    current[:n] = crowd.history_px[:, -1]
+    current[n:, 0] += np.arange(n_pad - n) * 1e3  # padded agents far from each other too
+    grid_now = np.zeros((n_pad, d))
+    grid_now[:n] = grids[:, -1]
+    agent_mask = np.zeros(n_pad, bool)
+    agent_mask[:n] = True
+
+    prior = np.full((n_pad, g), 1.0 / g) if goal_prior is None else np.broadcast_to(goal_prior, (n_pad, g)).copy()
+    if np.any(prior < 0) or not np.allclose(prior.sum(1), 1.0):
+        raise ValueError("goal_prior must be non-negative and sum to 1 over goals")
+    known = np.full(n_pad, -1, dtype=np.int64)
+    if crowd.robot is not None:
+        known[crowd.robot] = crowd.robot_goal
+        prior[crowd.robot] = np.eye(g)[crowd.robot_goal]
+    return CrowdFeatures(pair_grids, pair_vel, pair_mask, current, grid_now, agent_mask, known, prior, n)

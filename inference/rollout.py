@@ -1,0 +1,213 @@
+"""Goal inference (eq. 5) and joint Monte Carlo prediction (eqs. 6-8, Algorithm 1).
+
+One simulator serves MAP and full Bayes: :func:`simulate` is a jitted function of
+(hyperparameters, observations, key). Hyperparameters carry a leading *draw* axis ``K``: ``K = 1``
+for a MAP fit; ``K = S`` for posterior draws, Monte Carlo sample ``s`` then uses draw ``s mod K``
+for its goal posterior, its conditioning and its velocities.
+
+Goal inference (Sec. IV-D.1, eq. 5): ``log P(g | z_1:t) = log prior(g) + sum_axes log N(v_1:t-1 |
+m_g, K_g(O_1:t-1) + sigma_n,g^2 I) - logZ``: the GP marginal likelihood of the agent's own observed
+pairs under goal ``g``'s hyperparameters, normalised with logsumexp. Agents with fewer than
+``min_pairs`` observed pairs keep the prior (``Rollout.used_prior``). The robot's goal is known.
+
+Prediction (Sec. IV-D.2/3, Algorithm 1): each agent's GP pair (one per goal) is conditioned on its
+own observed pairs (``conditioning="own"``, the paper) or also on its goal's training pairs
+(``"own+train"``, beyond the paper). Step ``t+1`` is predicted from the observed grid ``O_t``.
+Velocities are sampled from the predictive of the *noisy* velocity, ``N(mu*, var* + sigma_n^2)``,
+since an observed step includes the noise the GP was fitted with (eq. 3). Positions
+``z_{t'+1} = z_{t'} + v``; grids are recomputed per sample from the sampled positions of the
+simulated agents; ``grid_mode`` chooses what the next step reads:
+
+- ``"mean"``: the mean over samples of the per-sample grids (line 8 of Algorithm 1, the paper);
+- ``"per_sample"``: each sample its own grid (beyond the paper);
+- ``"frozen"``: ``O_t`` for the whole rollout (the ablation ``ours_frozen``: no coupling).
+
+Goal marginalisation (eq. 6): each Monte Carlo sample draws each pedestrian's goal once from its
+posterior, and keeps it for the whole horizon; the robot keeps its known goal. The paper leaves
+open whether a goal is drawn per sample or the velocity distributions are mixed per step; a draw
+per sample and trajectory is the choice that makes each sample one coherent hypothesis (eq. 6 is a
+mixture over joint goal assignments, eq. 7 makes them independent across agents).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.scipy.special import logsumexp
+
+from crowdgp.inference.features import CrowdFeatures
+from crowdgp.models.gp import Collapsed, Hyper, Posterior, collapsed_noise, condition, mvn_log_density, predict_one
+from crowdgp.models.grids import frame_grids
+
+GRID_MODES = ("mean", "per_sample", "frozen")
+
+
+class Rollout(NamedTuple):
+    """Result of :func:`simulate` (padded agent axis ``N``; slice with ``features.num_agents``).
+
+    Attributes:
+        samples: ``(S, H, N, 2)`` sampled positions, pixels, steps ``t+1 .. t+H``.
+        goals: ``(S, N)`` the goal each sample drew for each agent.
+        goal_posterior: ``(K, N, G)`` P(g | observed path) under each hyperparameter draw.
+        used_prior: ``(N,)`` bool, too few observed pairs: the goal posterior is the prior.
+    """
+
+    samples: Array
+    goals: Array
+    goal_posterior: Array
+    used_prior: Array
+
+
+def _axes_hyper(hyper: Hyper) -> Hyper:
+    return hyper
+
+
+def goal_log_likelihood(hyper: Hyper, feats: CrowdFeatures, jitter: float) -> Array:
+    """``(N, G)`` log marginal likelihood of each agent's observed pairs under each goal.
+
+    ``hyper`` has batch ``(G, 2)`` (one draw).
+    """
+
+    def one(h, x, y, mask):
+        return mvn_log_density(h, x, y, jnp.full(y.shape, h.sigma_n**2), mask, jitter)
+
+    per_axis = jax.vmap(one, in_axes=(0, None, 1, None))  # hyper (2,), y (P, 2)
+    per_goal = jax.vmap(per_axis, in_axes=(0, None, None, None))  # hyper (G, 2)
+    per_agent = jax.vmap(per_goal, in_axes=(None, 0, 0, 0))
+    ll = per_agent(hyper, feats.pair_grids, feats.pair_velocities, feats.pair_mask)
+    return jnp.sum(ll, axis=-1)
+
+
+def goal_posterior(hyper: Hyper, feats: CrowdFeatures, jitter: float, min_pairs: int) -> tuple[Array, Array]:
+    """Eq. 5: ``(N, G)`` posterior over goals and ``(N,)`` "too few pairs: prior used"."""
+    ll = goal_log_likelihood(hyper, feats, jitter)
+    log_prior = jnp.log(feats.goal_prior)
+    n_pairs = jnp.sum(feats.pair_mask, axis=1)
+    used_prior = (n_pairs < min_pairs) | (feats.known_goal >= 0)
+    logp = jnp.where(used_prior[:, None], log_prior, log_prior + ll)
+    logp = logp - logsumexp(logp, axis=1, keepdims=True)
+    return jnp.exp(logp), used_prior & (feats.known_goal < 0)
+
+
+def condition_agents(
+    hyper: Hyper, feats: CrowdFeatures, train: Collapsed | None, jitter: float
+) -> Posterior:
+    """Condition every agent's GP for every goal and axis: a Posterior of batch ``(N, G, 2)``.
+
+    ``train`` (batch ``(G, 2)``) adds the goal's collapsed training pairs (``"own+train"``).
+    """
+
+    def own(h, x, y, mask):
+        return condition(h, x, y, jnp.full(y.shape, h.sigma_n**2), mask, jitter)
+
+    def own_train(h, tr, x, y, mask):
+        xx = jnp.concatenate([tr.inputs, x])
+        yy = jnp.concatenate([tr.mean, y])
+        noise = jnp.concatenate([collapsed_noise(h, tr), jnp.full(y.shape, h.sigma_n**2)])
+        mm = jnp.concatenate([tr.mask, mask])
+        return condition(h, xx, yy, noise, mm, jitter)
+
+    if train is None:
+        per_axis = jax.vmap(own, in_axes=(0, None, 1, None))
+        per_goal = jax.vmap(per_axis, in_axes=(0, None, None, None))
+        per_agent = jax.vmap(per_goal, in_axes=(None, 0, 0, 0))
+        return per_agent(hyper, feats.pair_grids, feats.pair_velocities, feats.pair_mask)
+    per_axis = jax.vmap(own_train, in_axes=(0, 0, None, 1, None))
+    per_goal = jax.vmap(per_axis, in_axes=(0, 0, None, None, None))
+    per_agent = jax.vmap(per_goal, in_axes=(None, None, 0, 0, 0))
+    return per_agent(hyper, train, feats.pair_grids, feats.pair_velocities, feats.pair_mask)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("horizon", "num_samples", "grid_mode", "grid_size", "window_px", "jitter", "min_pairs"),
+)
+def simulate(
+    hyper: Hyper,
+    feats: CrowdFeatures,
+    key: Array,
+    train: Collapsed | None = None,
+    *,
+    horizon: int,
+    num_samples: int,
+    grid_mode: str = "mean",
+    grid_size: int = 4,
+    window_px: float = 80.0,
+    jitter: float = 1e-8,
+    min_pairs: int = 1,
+) -> Rollout:
+    """Goal inference and the joint rollout of every agent (Algorithm 1).
+
+    Args:
+        hyper: hyperparameters with batch ``(K, G, 2)`` (``K`` draws; 1 for MAP).
+        feats: :class:`CrowdFeatures` (arrays; ``num_agents`` is ignored inside).
+        key: PRNG key; the same key gives identical samples.
+        train: collapsed training pairs, batch ``(G, 2)``, for ``"own+train"`` conditioning.
+        horizon: H steps. num_samples: S. grid_mode: ``"mean" | "per_sample" | "frozen"``.
+
+    Returns:
+        :class:`Rollout`.
+    """
+    if grid_mode not in GRID_MODES:
+        raise ValueError(f"grid_mode must be one of {GRID_MODES}, got {grid_mode!r}")
+    num_draws = jnp.shape(hyper.sigma_f)[0]
+    n = feats.current.shape[0]
+    key_goal, key_eps = jax.random.split(key)
+
+    post_goal, used_prior = jax.vmap(lambda h: goal_posterior(h, feats, jitter, min_pairs))(hyper)
+    posts = jax.vmap(lambda h: condition_agents(h, feats, train, jitter))(hyper)  # (K, N, G, 2)
+
+    draw_of_sample = jnp.arange(num_samples) % num_draws  # (S,)
+    logits = jnp.log(post_goal[draw_of_sample])  # (S, N, G)
+    goals = jax.random.categorical(key_goal, logits, axis=-1)  # (S, N)
+    goals = jnp.where(feats.known_goal[None, :] >= 0, feats.known_goal[None, :], goals)
+
+    agent_idx = jnp.arange(n)[None, :]
+    if grid_mode == "per_sample":
+        # one GP pair per (sample, agent): the draw and goal of that sample, read at its own grid
+        sample_posts = jax.tree.map(lambda a: a[draw_of_sample[:, None], agent_idx, goals], posts)  # (S, N, 2)
+
+        def predictive(grids):  # grids (S, N, D) -> mean, var (S, N, 2)
+            fn = jax.vmap(predict_one, in_axes=(0, None))  # axes
+            fn = jax.vmap(fn, in_axes=(0, 0))  # agents
+            fn = jax.vmap(fn, in_axes=(0, 0))  # samples
+            return fn(sample_posts, grids)
+    else:
+        # every sample reads the same grid: predict once per (draw, agent, goal, axis), then gather
+
+        def predictive(grids):  # grids (S, N, D), identical over S -> mean, var (S, N, 2)
+            fn = jax.vmap(predict_one, in_axes=(0, None))  # axes
+            fn = jax.vmap(fn, in_axes=(0, None))  # goals
+            fn = jax.vmap(fn, in_axes=(0, 0))  # agents
+            fn = jax.vmap(fn, in_axes=(0, None))  # draws
+            mean, var = fn(posts, grids[0])  # (K, N, G, 2)
+            pick = lambda t: t[draw_of_sample[:, None], agent_idx, goals]  # noqa: E731
+            return pick(mean), pick(var)
+
+    noise_var = posts.hyper.sigma_n[draw_of_sample[:, None], agent_idx, goals] ** 2  # (S, N, 2)
+
+    def grids_of(positions):  # (S, N, 2) -> (S, N, D)
+        return jax.vmap(lambda p: frame_grids(p, feats.agent_mask, grid_size, window_px))(positions)
+
+    eps = jax.random.normal(key_eps, (horizon, num_samples, n, 2), dtype=feats.current.dtype)
+    pos0 = jnp.broadcast_to(feats.current, (num_samples, n, 2))
+    grid0 = jnp.broadcast_to(feats.grid_now, (num_samples,) + feats.grid_now.shape)
+
+    def step(carry, eps_h):
+        pos, grid = carry
+        mean, var = predictive(grid)
+        vel = mean + jnp.sqrt(var + noise_var) * eps_h
+        new_pos = pos + vel
+        if grid_mode == "frozen":
+            new_grid = grid
+        else:
+            g = grids_of(new_pos)
+            new_grid = jnp.broadcast_to(jnp.mean(g, axis=0), g.shape) if grid_mode == "mean" else g
+        return (new_pos, new_grid), new_pos
+
+    _, path = jax.lax.scan(step, (pos0, grid0), eps)  # (H, S, N, 2)
+    return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0])
