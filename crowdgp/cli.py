@@ -182,11 +182,18 @@ def _reproduce_args(p):
     p.add_argument("--no-progress", action="store_true")
 
 
+def _benchmark_args(p):
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "benchmarks"), help="output folder")
+    p.add_argument("--repeats", type=int, default=5)
+
+
 _LATER: list[tuple[str, str, str]] = [
+    ("benchmark", "crowdgp.commands.cmd_benchmark", "time crowdgp against scikit-learn and a NumPy loop"),
     ("reproduce", "crowdgp.commands.cmd_reproduce", "fit, evaluate every method on both protocols, write Table I"),
     ("predict", "crowdgp.commands.cmd_predict", "goal posteriors and joint trajectory samples at one frame"),
 ]
-_LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args}
+_LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args}
 
 
 def main(argv: list[str] | None = None) -> int:

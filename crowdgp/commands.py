@@ -71,3 +71,18 @@ def cmd_reproduce(args) -> int:
                     protocols=args.protocols, progress=not args.no_progress)
     print(f"done in {run['total_seconds']:.1f} s; table: {Path(args.out) / 'table.md'}")
     return 0
+
+
+def cmd_benchmark(args) -> int:
+    from crowdgp.analysis.benchmark import run_benchmarks
+
+    config = _load_config(args)
+    scene = _scene(args, config)
+    repeats = 2 if args.quick else args.repeats
+    report = run_benchmarks(scene, config, args.out, repeats=repeats, quick=args.quick)
+    for r in report["results"]:
+        ratio = "" if r["ratio"] is None else f", {r['ratio']:.1f}x vs reference"
+        print(f"{r['name']}: {r['crowdgp_median_s']:.4g} s median{ratio}; target {r['target']}: "
+              f"{'met' if r['met'] else 'not met'}")
+    print(f"written to {args.out}")
+    return 0

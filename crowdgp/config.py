@@ -60,7 +60,7 @@ class Config:
     sigma_f_bounds: tuple[float, float] = (1e-3, 1e3)
     sigma_n_bounds: tuple[float, float] = (1e-3, 1e3)
     #: L-BFGS restarts from jittered initial points (best optimum kept)
-    map_restarts: int = 3
+    map_restarts: int = 2
     map_seed: int = 0
 
     # --- prediction (eqs. 5-8, Algorithm 1) ---------------------------------------------------
