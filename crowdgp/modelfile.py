@@ -30,13 +30,19 @@ _DATA = ("inputs", "mean", "counts", "within_ss", "mask")
 
 
 def _content_hash(ds: xr.Dataset) -> str:
+    """SHA-256 over every stored array (data variables and coordinates, e.g. the destinations)
+    and every attribute but the checksum itself (e.g. the config)."""
     digest = hashlib.sha256()
-    for name in sorted(ds.data_vars):
+    for name in sorted(ds.variables):
         arr = np.ascontiguousarray(ds[name].values)
         digest.update(name.encode())
         digest.update(str(arr.dtype).encode())
         digest.update(str(arr.shape).encode())
         digest.update(arr.tobytes())
+    for key in sorted(k for k in ds.attrs if k != "content_sha256"):
+        value = ds.attrs[key]
+        value = value.item() if isinstance(value, np.generic) else value
+        digest.update(f"{key}={value!r}\n".encode())
     return digest.hexdigest()
 
 

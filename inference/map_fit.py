@@ -28,6 +28,7 @@ from crowdgp.config import Config
 from crowdgp.models.features import GoalData
 from crowdgp.models.gp import Collapsed, Hyper, collapse
 from crowdgp.models.interaction import interaction_model
+from crowdgp.numerics import require_x64
 
 AXES = ("x", "y")
 
@@ -165,6 +166,7 @@ def fit_map(goal_data: GoalData, config: Config) -> InteractionFit:
         goal_data: training pairs by true goal (:func:`crowdgp.models.features.pairs_by_goal`).
         config: model options (mean function, prior, bounds, restarts, jitter, seed).
     """
+    require_x64()
     data = collapse_goal_data(goal_data)
     num_goals = data.inputs.shape[0]
     num_cells = data.inputs.shape[-1]

@@ -19,6 +19,7 @@ from crowdgp.inference.predictors import Prediction, register
 from crowdgp.inference.rollout import simulate
 from crowdgp.inference.training import train
 from crowdgp.models.features import Split
+from crowdgp.numerics import require_x64
 from crowdgp.scene import Scene
 
 
@@ -38,6 +39,7 @@ class OursPredictor:
 
     def __init__(self, fit: InteractionFit, config: Config, *, grid_mode: str = "mean",
                  name: str = "ours", hyper_draws=None):
+        require_x64()
         self.fit = fit
         self.config = config
         self.grid_mode = grid_mode

@@ -8,8 +8,10 @@ time ``t`` only the pairs with ``s <= t-1`` exist and they use positions up to `
 The true goal of a training pedestrian (used only for training) is the destination best aligned
 with its final heading: the smallest angle between the displacement of its last
 ``goal_heading_steps`` steps and the direction from its last position to the destination,
-measured in pixels. (Measured on ETH: this gives all four destinations training data, 20/12/5/13
-among the first 50 pedestrians; "nearest destination to the last position" gives goal 0 none.)
+measured in pixels. (Measured on ETH with this code: all four destinations get training data,
+22/12/5/11 pedestrians among the first 50, 1109 pairs, 191 distinct grids; the issue that asked
+for the rule quoted 20/12/5/13 and 1003 pairs, which we could not reproduce with any heading
+variant tried. "Nearest destination to the last position" gives goal 0 none.)
 """
 
 from __future__ import annotations
