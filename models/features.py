@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.errors import DataError
-from crowdgp.models.grids import scene_grids
+from crowdgp.models.grids import frame_grids_numpy
 from crowdgp.scene import Scene
 
 
@@ -70,11 +70,19 @@ def train_split(scene: Scene, num_train: int) -> Split:
 
 
 def all_grids(scene: Scene, config: Config) -> NDArray[np.float64]:
-    """``(F, P, M*M)`` grid of every pedestrian at every frame, counting all present agents."""
-    pos = np.where(scene.present[..., None], scene.px, 0.0)
-    return np.asarray(
-        scene_grids(pos, scene.present, grid_size=config.grid_size, window_px=config.window_px)
-    )
+    """``(F, P, M*M)`` grid of every pedestrian at every frame, counting all present agents.
+
+    Computed frame by frame over the agents present (at most a few dozen), so memory stays
+    ``O(F * P * M^2)`` and nothing is compiled.
+    """
+    out = np.zeros((len(scene.frames), scene.num_peds, config.num_cells))
+    for f in range(len(scene.frames)):
+        cols = np.flatnonzero(scene.present[f])
+        if cols.size:
+            out[f, cols] = frame_grids_numpy(
+                scene.px[f, cols], np.ones(cols.size, bool), config.grid_size, config.window_px
+            )
+    return out
 
 
 def training_pairs(
