@@ -1,0 +1,212 @@
+"""Goal inference and the joint Monte Carlo rollout of crowdgp's residual model.
+
+What is read from a :class:`~crowdgp.inference.crowd.Crowd` (:func:`residual_features`, observed
+past only): each agent's position ``z_t``, its last ``K`` observed steps (the mean function's
+window), and its latest ``opts.goal_pairs`` observed pairs ``(x_s, y_s)``, ``s <= t-1`` (so they
+use positions up to ``z_t``; neighbours at step ``s`` are every agent of the crowd's universe
+observed then, predicted or not).
+
+Goal inference (eq. 5's role): ``log P(g | past) = log prior(g) + sum_s sum_a log N(y_s,a |
+mu_a(x_s(g)), var_a(x_s(g)) + sigma_n,a^2) - logZ`` — the model's predictive density of the
+agent's own observed pairs with the goal direction of ``g`` in the input (pairs treated as
+independent given the training data). Uniform prior; agents without a pair keep it; the robot's
+goal is known (one-hot). Without the goal input the posterior is the prior.
+
+Rollout (Algorithm 1 with this model): every Monte Carlo sample draws each agent's goal once,
+then for ``k = 1..H``: ``u`` = mean of the last ``K`` steps (observed, then simulated), heading
+frame, grid of each agent from the *simulated positions of the same sample* (``"per_sample"``) or
+their mean over samples (``"mean"``, the paper's line 8), ``y ~ N(mu, noise_scale^2 (var +
+sigma_n^2))``, ``v = u + R y``, ``z <- z + v``. All agents and samples in one ``vmap``; steps in a
+``lax.scan``; jitted, padded shapes (agents to a power of two, pairs to ``goal_pairs``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.scipy.special import logsumexp
+from numpy.typing import NDArray
+
+from crowdgp.inference.crowd import Crowd
+from crowdgp.inference.features import FAR_AWAY, bucket
+from crowdgp.inference.residual_fit import mean_velocity
+from crowdgp.models.residual_model import (
+    DTCPredictor,
+    ResidualOptions,
+    agent_input,
+    assemble_input,
+    dtc_predict_one,
+    heading,
+    heading_grid,
+    target_of,
+    velocity_of,
+)
+
+
+class ResidualFeatures(NamedTuple):
+    """Padded inputs of one crowd (``N`` agents padded, ``P = goal_pairs``, ``A`` all agents).
+
+    Attributes:
+        current: ``(N, 2)`` z_t px. steps: ``(N, K, 2)`` last K observed steps (oldest first).
+        steps_mask: ``(N, K)``. agent_mask: ``(N,)``.
+        pair_ego, pair_u, pair_v: ``(N, P, 2)`` z_s, u_s, v_s of the own pairs. pair_mask ``(N, P)``.
+        pair_others: ``(N, P, A, 2)`` every universe agent at step s; pair_valid ``(N, P, A)``.
+        known_goal: ``(N,)`` robot's goal index, -1 otherwise. destinations: ``(G, 2)`` px.
+        num_agents: real agents.
+    """
+
+    current: NDArray
+    steps: NDArray
+    steps_mask: NDArray
+    agent_mask: NDArray
+    pair_ego: NDArray
+    pair_u: NDArray
+    pair_v: NDArray
+    pair_mask: NDArray
+    pair_others: NDArray
+    pair_valid: NDArray
+    known_goal: NDArray
+    destinations: NDArray
+    num_agents: int
+
+
+def residual_features(crowd: Crowd, opts: ResidualOptions, min_agents: int = 4) -> ResidualFeatures:
+    """Everything the rollout reads from ``crowd`` (module docstring)."""
+    n, t_len, _ = crowd.history_px.shape
+    k, p = opts.velocity_window, opts.goal_pairs
+    n_pad = bucket(n, min_agents)
+    pos = np.concatenate([crowd.history_px, crowd.others_px])  # (A, T, 2)
+    obs = np.concatenate([crowd.observed, crowd.others_observed])
+    a_real = len(pos)
+    a_pad = bucket(a_real, min_agents)
+    current = np.full((n_pad, 2), FAR_AWAY)
+    current[n:, 0] += np.arange(n_pad - n) * 1e3
+    current[:n] = crowd.history_px[:, -1]
+    steps = np.zeros((n_pad, k, 2))
+    steps_mask = np.zeros((n_pad, k), bool)
+    steps_mask[:, -1] = True  # padded agents: one zero step (no division by zero)
+    shape = (n_pad, p)
+    pe, pu, pv = np.zeros(shape + (2,)), np.zeros(shape + (2,)), np.zeros(shape + (2,))
+    pm = np.zeros(shape, bool)
+    po = np.zeros(shape + (a_pad, 2))
+    pval = np.zeros(shape + (a_pad,), bool)
+    for i in range(n):
+        ob = crowd.observed[i]
+        # the run of consecutive observations ending at t
+        start = t_len - 1 - int(np.argmin(ob[::-1])) + 1 if not ob.all() else 0
+        z = crowd.history_px[i, start:]
+        vel = np.diff(z, axis=0)  # (L-1, 2), L >= 2
+        last = vel[-k:]
+        steps[i, k - len(last):] = last
+        steps_mask[i] = False
+        steps_mask[i, k - len(last):] = True
+        if len(z) >= 3:
+            ubar = mean_velocity(vel, k)
+            s = np.arange(1, len(z) - 1)[-p:]  # pair steps within the run, latest p
+            m = len(s)
+            pe[i, :m], pu[i, :m], pv[i, :m] = z[s], ubar[s - 1], vel[s]
+            pm[i, :m] = True
+            cols = start + s
+            po[i, :m, :a_real] = np.where(obs[:, cols, None], pos[:, cols], 0.0).transpose(1, 0, 2)
+            pval[i, :m, :a_real] = obs[:, cols].T
+            pval[i, :m, i] = False
+    known = np.full(n_pad, -1, np.int64)
+    if crowd.robot is not None:
+        known[crowd.robot] = crowd.robot_goal
+    mask = np.zeros(n_pad, bool)
+    mask[:n] = True
+    return ResidualFeatures(current, steps, steps_mask, mask, pe, pu, pv, pm, po, pval, known,
+                            np.asarray(crowd.destinations_px, np.float64), n)
+
+
+class ResidualRollout(NamedTuple):
+    """``samples (S, H, N, 2)`` px; ``goals (S, N)``; ``goal_posterior (N, G)`` (padded ``N``)."""
+
+    samples: Array
+    goals: Array
+    goal_posterior: Array
+
+
+def _log_normal(y, mu, var):
+    return -0.5 * (jnp.log(2 * jnp.pi * var) + (y - mu) ** 2 / var)
+
+
+def goal_posterior(pred: DTCPredictor, feats: ResidualFeatures, opts: ResidualOptions,
+                   grid_size: int, window_px: float) -> Array:
+    """``(N, G)`` posterior over goals (module docstring)."""
+    num_goals = feats.destinations.shape[0]
+    uniform = jnp.full((feats.current.shape[0], num_goals), -jnp.log(num_goals))
+    if opts.use_goal:
+        def pair_ll(e, u, v, o, ok, goal):
+            x, _, h, n = agent_input(e, u, o, ok, goal, opts, grid_size, window_px)
+            mu, var = dtc_predict_one(pred, x)
+            y = target_of(v, u, h, n, opts)
+            return jnp.sum(_log_normal(y, mu, var + pred.hyper.sigma_n**2))
+
+        fn = jax.vmap(pair_ll, in_axes=(None, None, None, None, None, 0))  # goals
+        fn = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None))  # pairs
+        fn = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None))  # agents
+        ll = fn(feats.pair_ego, feats.pair_u, feats.pair_v, feats.pair_others, feats.pair_valid,
+                feats.destinations)  # (N, P, G)
+        ll = jnp.sum(jnp.where(feats.pair_mask[..., None], ll, 0.0), axis=1)
+        logp = uniform + ll
+    else:
+        logp = uniform
+    known = jax.nn.one_hot(jnp.maximum(feats.known_goal, 0), num_goals)
+    logp = jnp.where(feats.known_goal[:, None] >= 0, jnp.log(known + 1e-300), logp)
+    return jnp.exp(logp - logsumexp(logp, axis=1, keepdims=True))
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
+def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *, horizon: int,
+                      num_samples: int, opts: ResidualOptions, grid_size: int = 4,
+                      window_px: float = 80.0) -> ResidualRollout:
+    """Goal inference and the joint rollout (module docstring); same key, same samples."""
+    n = feats.current.shape[0]
+    key_goal, key_eps = jax.random.split(key)
+    post = goal_posterior(pred, feats, opts, grid_size, window_px)
+    goals = jax.random.categorical(key_goal, jnp.log(post + 1e-300)[None], axis=-1,
+                                   shape=(num_samples, n))
+    goals = jnp.where(feats.known_goal[None] >= 0, feats.known_goal[None], goals)
+    goal_px = feats.destinations[goals]  # (S, N, 2)
+    not_self = ~jnp.eye(n, dtype=bool)
+    sn2 = pred.hyper.sigma_n**2
+
+    def frame_of(pos_s, u_s):  # one sample: (N, 2) -> h, n, grid (N, ...)
+        def one(i):
+            h, nn = heading(u_s[i], opts.heading_frame)
+            g = heading_grid(pos_s[i], h, nn, pos_s, feats.agent_mask & not_self[i], grid_size, window_px)
+            return h, nn, g
+
+        return jax.vmap(one)(jnp.arange(n))
+
+    def move(pos, u, h, nn, grid, gp, eps):  # one agent of one sample
+        x = assemble_input(grid, pos, u, gp, h, nn, opts)
+        mu, var = dtc_predict_one(pred, x)
+        y = mu + opts.noise_scale * jnp.sqrt(var + sn2) * eps
+        return velocity_of(y, u, h, nn, opts)
+
+    move_all = jax.vmap(jax.vmap(move))  # samples, agents
+
+    def step(carry, eps):
+        pos, steps, smask = carry  # (S, N, 2), (S, N, K, 2), (N, K)
+        w = smask.astype(pos.dtype)[None, :, :, None]
+        u = jnp.sum(steps * w, axis=2) / jnp.sum(w, axis=2)
+        h, nn, grid = jax.vmap(frame_of)(pos, u)
+        if opts.grid_mode == "mean":
+            grid = jnp.broadcast_to(jnp.mean(grid, axis=0), grid.shape)
+        v = move_all(pos, u, h, nn, grid, goal_px, eps)
+        new_steps = jnp.concatenate([steps[:, :, 1:], v[:, :, None]], axis=2)
+        new_mask = jnp.concatenate([smask[:, 1:], jnp.ones((n, 1), bool)], axis=1)
+        return (pos + v, new_steps, new_mask), pos + v
+
+    eps = jax.random.normal(key_eps, (horizon, num_samples, n, 2), dtype=feats.current.dtype)
+    pos0 = jnp.broadcast_to(feats.current, (num_samples, n, 2))
+    steps0 = jnp.broadcast_to(feats.steps, (num_samples,) + feats.steps.shape)
+    _, path = jax.lax.scan(step, (pos0, steps0, jnp.asarray(feats.steps_mask)), eps)
+    return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)
