@@ -198,6 +198,10 @@ _LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "be
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    # Our matrices are small (at most a few hundred rows): BLAS threads only add contention, and
+    # on a shared 2-core machine they made a 132 x 132 Cholesky 1000x slower (measured).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     import crowdgp
 
     crowdgp.enable_x64()
