@@ -1,0 +1,281 @@
+"""Smoke tests of every ``crowdgp`` command, in-process through ``crowdgp.cli.main`` (one real
+subprocess for the console script), with tiny configurations.
+
+The interaction model is fitted for real (``--quick``: no restarts); fits are memoised per
+(data, config) for this module, so ``fit``, ``predict`` without ``--model`` and ``reproduce``
+(same ``--quick`` config) share one fit; ``reproduce``'s zero-mean fit (its goal-inference
+report) is the second and last real fit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+import xarray as xr
+from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file
+from crowdgp.inference import training
+
+from crowdgp.cli import main
+from crowdgp.config import Config, quick_config
+from crowdgp.modelfile import load_model
+
+FRAME, ROBOT, ROBOT_GOAL = 4325, 75, 1
+SUBCOMMANDS = [["data"], ["data", "fetch"], ["data", "info"], ["fit"], ["predict"], ["reproduce"]]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: the one tiny configuration of every command here (so that they share one memoised fit)
+TINY = ["--quick", "--set", "full_frame_stride=200"]
+TINY_CONFIG = quick_config().replace(full_frame_stride=200)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_blas_thread():
+    """One OpenBLAS thread while this module runs (belongs in conftest.py; see the report)."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import scipy.linalg  # noqa: F401  (load every OpenBLAS before limiting it)
+
+    jax.numpy.linalg.cholesky(jax.numpy.eye(2)).block_until_ready()
+    with threadpoolctl.threadpool_limits(1):
+        yield
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fit_calls():
+    """Memoise ``training.train`` by (data hash, config); returns the list of real fits made."""
+    real_train = training.train
+    cache, calls = {}, []
+
+    def memo_train(scene, config):
+        key = (scene.data_hash, config)
+        if key not in cache:
+            calls.append(config)
+            cache[key] = real_train(scene, config)
+        return cache[key]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(training, "train", memo_train)
+        yield calls
+
+
+def run_cli(argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in argv])
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("cli")
+
+
+@pytest.fixture(scope="module")
+def fitted(eth_dir, work):
+    """``crowdgp fit --quick``: (return code, stdout, model path, reports folder)."""
+    model, reports = work / "tmp" / "model.nc", work / "tmp" / "rep"
+    rc, out, err = run_cli(["fit", "--data", eth_dir, "--out", model, "--reports", reports, *TINY])
+    assert rc == 0, err
+    return rc, out, model, reports
+
+
+# --- help -----------------------------------------------------------------------------------------
+
+
+def test_console_script_help():
+    exe = shutil.which("crowdgp", path=str(Path(sys.executable).parent)) or shutil.which("crowdgp")
+    if exe is None:
+        pytest.skip("the crowdgp console script is not installed")
+    res = subprocess.run([exe, "--help"], check=False, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.startswith("usage: crowdgp")
+    for name in ("data", "fit", "predict", "reproduce"):
+        assert name in res.stdout
+
+
+@pytest.mark.parametrize("words", SUBCOMMANDS, ids=" ".join)
+def test_subcommand_help(words, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([*words, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: crowdgp {' '.join(words)}")
+    expected = {"fetch": "--url", "info": "--data", "fit": "--reports", "predict": "--robot-goal",
+                "reproduce": "--methods", "data": "fetch"}[words[-1]]
+    assert expected in out
+
+
+def test_no_subcommand_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([])
+    assert exc.value.code == 2
+    assert "usage: crowdgp" in capsys.readouterr().err
+
+
+# --- data ---------------------------------------------------------------------------------------
+
+
+def test_data_info(eth_dir, eth_scene):
+    rc, out, err = run_cli(["data", "info", "--data", eth_dir])
+    assert rc == 0, err
+    assert f"pedestrians: {eth_scene.num_peds}" in out
+    assert f"data sha256: {eth_scene.data_hash}" in out
+    assert "training: first 50 pedestrians" in out
+
+
+def test_data_fetch_from_a_closed_port_fails_cleanly(work):
+    with socket.socket() as s:  # a port nothing listens on: bound, then released
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dest = work / "tmp" / "d"
+    rc, _out, err = run_cli(["data", "fetch", "--url", f"http://127.0.0.1:{port}/x.tgz", "--dest", dest, "--quiet"])
+    assert rc == 2
+    assert err.startswith("crowdgp: error:") and f"127.0.0.1:{port}" in err and "Traceback" not in err
+    assert not dest.exists()
+    assert not [p for p in dest.parent.iterdir() if p.name.startswith(".d.fetch")]
+
+
+# --- fit ------------------------------------------------------------------------------------------
+
+
+def test_fit_prints_the_table_and_writes_model_and_figures(fitted, eth_scene):
+    _rc, out, model, reports = fitted
+    lines = out.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.split()[:3] == ["goal", "axis", "peds"])
+    assert lines[header].split() == ["goal", "axis", "peds", "pairs", "grids", "sigma_f", "sigma_n", "mean",
+                                     "logML", "ok"]
+    rows = [line.split() for line in lines[header + 2: header + 2 + 2 * eth_scene.num_goals]]
+    assert [(r[0], r[1]) for r in rows] == [(str(g), a) for g in range(eth_scene.num_goals) for a in ("x", "y")]
+    assert f"model written to {model}" in out
+    loaded = load_model(model)
+    assert loaded.data_hash == eth_scene.data_hash
+    assert loaded.config == TINY_CONFIG
+    assert loaded.fit.hyper.sigma_f.shape == (eth_scene.num_goals, 2)
+    assert loaded.fit.hyper.lengthscale.shape == (eth_scene.num_goals, 2, 16)
+    for name in ("lengthscales.png", "training_tracks.png"):
+        assert (reports / name).read_bytes()[:8] == PNG_MAGIC
+
+
+# --- predict ------------------------------------------------------------------------------------
+
+
+def predict_args(eth_dir, out, *extra):
+    return ["predict", "--data", eth_dir, "--frame", FRAME, "--horizon", 5, "--robot", ROBOT,
+            "--robot-goal", ROBOT_GOAL, "--samples", 8, "--out", out, *extra]
+
+
+def test_predict_with_model(fitted, eth_dir, eth_scene, work):
+    model = fitted[2]
+    out_nc = work / "tmp" / "p.nc"
+    rc, out, err = run_cli(predict_args(eth_dir, out_nc, "--model", model))
+    assert rc == 0, err
+    assert out_nc.is_file() and out_nc.with_suffix(".png").read_bytes()[:8] == PNG_MAGIC
+    with xr.open_dataset(out_nc, engine="h5netcdf") as ds:
+        assert ds["samples_px"].dims == ("sample", "step", "agent", "xy")
+        assert ds.sizes["sample"] == 8 and ds.sizes["step"] == 5 and ds.sizes["xy"] == 2
+        assert ds["goal_posterior"].dims == ("agent", "goal") and ds.sizes["goal"] == eth_scene.num_goals
+        assert ds.attrs["robot_id"] == ROBOT and ds.attrs["prediction_frame"] == FRAME
+        n = ds.sizes["agent"]
+    assert f"frame {FRAME}: {n} agents, H = 5, S = 8" in out
+    assert f"  {ROBOT:>4}: 0.000 1.000 0.000 0.000 robot" in out
+    assert "no --model given" not in out
+
+
+def test_predict_without_model_fits_first(fitted, fit_calls, eth_dir, work):
+    before = len(fit_calls)
+    out_nc = work / "tmp" / "p_nomodel.nc"
+    rc, out, err = run_cli(predict_args(eth_dir, out_nc, *TINY))
+    assert rc == 0, err
+    assert out.splitlines()[0] == "no --model given: fitting the interaction model first ..."
+    assert "fitted in" in out and out_nc.is_file()
+    assert len(fit_calls) == before  # the same config as `fit --quick`: the memoised fit
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (["--frame", 4326], "frame 4326 is not annotated"),
+        (["--robot", 9999], "robot 9999 is not observed at frame 4325"),
+        (["--robot-goal", 9], "robot goal 9 is not one of the 4 destinations"),
+        (["--horizon", 0], "--horizon must be >= 1"),
+    ],
+    ids=["bad-frame", "unknown-robot", "bad-robot-goal", "bad-horizon"],
+)
+def test_predict_user_errors_exit_2(fitted, eth_dir, work, change, message):
+    args = predict_args(eth_dir, work / "tmp" / "bad.nc", "--model", fitted[2])
+    i = args.index(change[0])
+    args[i + 1] = change[1]
+    rc, _out, err = run_cli(args)
+    assert rc == 2
+    assert err.startswith("crowdgp: error:") and message in err, err
+    assert "Traceback" not in err
+    assert not (work / "tmp" / "bad.nc").exists()
+
+
+def test_predict_robot_goal_without_robot_exit_2(fitted, eth_dir, work):
+    args = ["predict", "--data", eth_dir, "--model", fitted[2], "--frame", FRAME, "--robot-goal", 1,
+            "--out", work / "tmp" / "bad.nc"]
+    rc, _, err = run_cli(args)
+    assert rc == 2 and "--robot-goal needs --robot" in err
+
+
+def test_predict_with_a_damaged_model_file_exit_2(eth_dir, work):
+    bad = work / "tmp" / "broken.nc"
+    bad.parent.mkdir(parents=True, exist_ok=True)
+    bad.write_bytes(b"not a netCDF file")
+    rc, _, err = run_cli(["predict", "--data", eth_dir, "--model", bad, "--frame", FRAME,
+                          "--out", work / "tmp" / "bad.nc"])
+    assert rc == 2 and "not a readable netCDF model file" in err and "Traceback" not in err
+
+
+# --- reproduce ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reproduced(fitted, eth_dir, work):
+    out_dir = work / "tmp" / "r"
+    rc, out, err = run_cli(["reproduce", *TINY, "--data", eth_dir, "--out", out_dir,
+                            "--methods", "ours", "constant_velocity", "--no-progress"])
+    assert rc == 0, err
+    return out_dir, out
+
+
+def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
+    out_dir, out = reproduced
+    for name in ("table.csv", "table.md", "predictions.csv.gz", "scenarios.csv", "run.json", "model.nc"):
+        assert (out_dir / name).is_file(), name
+    header = (out_dir / "table.csv").read_text().splitlines()[0]
+    assert header.split(",") == ["protocol", "method", "metric", "horizon", "units", "value", "ci_low",
+                                 "ci_high", "paper_value"]
+    assert tuple(header.split(",")) == TABLE_COLUMNS
+    table = read_table_csv(out_dir / "table.csv")
+    # the methods asked for, plus the true paths' collision rate for reference
+    assert {r.method for r in table} == {"ours", "constant_velocity", "ground_truth"}
+    assert {r.metric for r in table if r.method == "ground_truth"} == {"collision_rate"}
+    assert {r.metric for r in table if r.method == "ours"} >= {"ade", "fde", "collision_rate"}
+    assert {r.protocol for r in table} == {"paper", "full"}
+    assert {r.horizon for r in table} >= {1, 2, 5}
+    run = json.loads((out_dir / "run.json").read_text())
+    for key in ("config", "data_sha256", "code_version", "stage_seconds"):
+        assert key in run, key
+    assert run["data_sha256"] == eth_scene.data_hash
+    assert Config.from_dict(run["config"]) == TINY_CONFIG
+    assert {"fit", "evaluate", "table"} <= set(run["stage_seconds"])
+    assert "ours" in (out_dir / "table.md").read_text()
+    # two real fits in this module: the --quick constant-mean model (shared) and the zero-mean one
+    assert [c.mean_function for c in fit_calls] == ["constant", "zero"]
+    assert f"table: {out_dir / 'table.md'}" in out
+
+
+def test_reproduced_table_recomputes_from_predictions(reproduced):
+    out_dir, _ = reproduced
+    config = Config.from_dict(json.loads((out_dir / "run.json").read_text())["config"])
+    recomputed = table_from_file(out_dir / "predictions.csv.gz", config)
+    assert table_csv(recomputed) == (out_dir / "table.csv").read_text()
