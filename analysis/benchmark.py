@@ -129,20 +129,17 @@ def bench_predict(scene, config: Config, repeats: int, fit) -> dict:
         jax.block_until_ready(o.samples)
 
     ours = _timeit(call, repeats * 10)
-    ref_times = None
-    reference = None
-    try:
-        from crowdgp.inference import rollout_reference as rr
+    from crowdgp.inference import rollout_reference as rr
 
-        def ref_call():
-            rr.reference_from_key(pred.hyper, feats, jax.random.key(1), horizon=20, num_samples=100,
-                                  grid_mode="mean", grid_size=cfg.grid_size, window_px=cfg.window_px,
-                                  jitter=cfg.jitter)
+    post, _ = rr.goal_posterior_reference(pred.hyper, feats, cfg.jitter, cfg.min_pairs_for_goal)
+    goals, eps = rr.draws_from_key(jax.random.key(1), post, feats.known_goal, horizon=20, num_samples=100)
 
-        ref_times = _timeit(ref_call, max(1, repeats // 2))
-        reference = "plain NumPy loop implementation of Algorithm 1 (the tests' oracle)"
-    except (ImportError, AttributeError):
-        pass
+    def ref_call():
+        rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
+                              grid_size=cfg.grid_size, window_px=cfg.window_px, jitter=cfg.jitter)
+
+    ref_times = _timeit(ref_call, max(1, repeats // 2))
+    reference = "plain NumPy loop implementation of Algorithm 1 (the tests' oracle)"
     return _result("predict", ours, reference, ref_times, "< 5 ms per call (N=11, S=100, H=20)",
                    bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(crowd.num_agents))
 
