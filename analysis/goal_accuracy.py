@@ -85,7 +85,7 @@ def accuracy_csv(results: dict[str, GoalAccuracy]) -> str:
     lines = ["mean_function,observed_steps,num_peds,accuracy,mean_log_p_true"]
     for name, r in results.items():
         for k, step in enumerate(r.steps):
-            lines.append(f"{name},{step},{int(r.valid[:, k].sum())},{r.accuracy[k]!r},{r.log_score[k]!r}")
+            lines.append(f"{name},{step},{int(r.valid[:, k].sum())},{float(r.accuracy[k])!r},{float(r.log_score[k])!r}")
     return "\n".join(lines) + "\n"
 
 
