@@ -211,3 +211,30 @@ def simulate(
 
     _, path = jax.lax.scan(step, (pos0, grid0), eps)  # (H, S, N, 2)
     return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0])
+
+
+
+def trajectory_model(feats: CrowdFeatures, train: Collapsed | None = None, *, num_goals: int, num_cells: int,
+                     mean_function: str = "constant", horizon: int, num_samples: int, grid_mode: str = "mean",
+                     grid_size: int = 4, window_px: float = 80.0, jitter: float = 1e-8,
+                     min_pairs: int = 1) -> None:
+    """Predictive simulation as a NumPyro model, so ``numpyro.infer.Predictive`` can wrap :func:`simulate`.
+
+    The hyperparameter sites are those of :func:`crowdgp.models.interaction.interaction_model`
+    (same names, shapes and weak priors); ``Predictive(trajectory_model, posterior_samples=draws)``
+    substitutes one posterior draw per call (``K = 1``) and uses NumPyro's PRNG key, giving one
+    joint rollout per draw; without ``posterior_samples`` it is the prior predictive. The hot path
+    (evaluation, ``crowdgp predict``) calls :func:`simulate` directly. Deterministic sites:
+    ``samples`` ``(S, H, N, 2)`` and ``goal_posterior`` ``(1, N, G)``.
+    """
+    import numpyro
+
+    from crowdgp.models.interaction import sample_hyper
+
+    hyper = sample_hyper(num_goals, num_cells, mean_function=mean_function, prior="weak")
+    hyper = jax.tree.map(lambda a: a[None], hyper)
+    out = simulate(hyper, feats, numpyro.prng_key(), train, horizon=horizon, num_samples=num_samples,
+                   grid_mode=grid_mode, grid_size=grid_size, window_px=window_px, jitter=jitter,
+                   min_pairs=min_pairs)
+    numpyro.deterministic("samples", out.samples)
+    numpyro.deterministic("goal_posterior", out.goal_posterior)

@@ -100,6 +100,14 @@ def interaction_model(data: Collapsed, *, mean_function: str = "constant", prior
         jitter: added to each observation's noise variance, px^2/step^2.
     """
     num_goals, num_axes, _, num_cells = jnp.shape(data.inputs)
+    hyper = sample_hyper(num_goals, num_cells, mean_function=mean_function, prior=prior, num_axes=num_axes)
+    with numpyro.plate("goal", num_goals, dim=-2), numpyro.plate("axis", num_axes, dim=-1):
+        numpyro.sample("velocity", CollapsedGPMarginal(hyper, data, jitter), obs=data.mean)
+
+
+def sample_hyper(num_goals: int, num_cells: int, *, mean_function: str = "constant", prior: str = "weak",
+                 num_axes: int = 2) -> Hyper:
+    """The hyperparameter sites of the model (batch ``(G, 2)``), shared with the predictive model."""
     with numpyro.plate("goal", num_goals, dim=-2), numpyro.plate("axis", num_axes, dim=-1):
         sigma_f = numpyro.sample("sigma_f", _positive_prior("sigma_f", prior))
         sigma_n = numpyro.sample("sigma_n", _positive_prior("sigma_n", prior))
@@ -121,5 +129,4 @@ def interaction_model(data: Collapsed, *, mean_function: str = "constant", prior
             mean = jnp.zeros(jnp.shape(sigma_f))
         else:
             raise ValueError(f"mean_function must be 'zero' or 'constant', got {mean_function!r}")
-        hyper = Hyper(sigma_f, lengthscale, sigma_n, mean)
-        numpyro.sample("velocity", CollapsedGPMarginal(hyper, data, jitter), obs=data.mean)
+    return Hyper(sigma_f, lengthscale, sigma_n, mean)
