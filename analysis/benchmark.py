@@ -131,8 +131,8 @@ def bench_predict(scene, config: Config, repeats: int, fit) -> dict:
     ours = _timeit(call, repeats * 10)
     from crowdgp.inference import rollout_reference as rr
 
-    post, _ = rr.goal_posterior_reference(pred.hyper, feats, cfg.jitter, cfg.min_pairs_for_goal)
-    goals, eps = rr.draws_from_key(jax.random.key(1), post, feats.known_goal, horizon=20, num_samples=100)
+    goals, eps = rr.draws_from_key(jax.random.key(1), out.goal_posterior, feats.known_goal, horizon=20,
+                                   num_samples=100)
 
     def ref_call():
         rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
