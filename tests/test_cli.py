@@ -18,7 +18,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import jax
 import pytest
 import xarray as xr
 from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file
@@ -34,17 +33,6 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: the one tiny configuration of every command here (so that they share one memoised fit)
 TINY = ["--quick", "--set", "full_frame_stride=200"]
 TINY_CONFIG = quick_config().replace(full_frame_stride=200)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_blas_thread():
-    """One OpenBLAS thread while this module runs (belongs in conftest.py; see the report)."""
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    import scipy.linalg  # noqa: F401  (load every OpenBLAS before limiting it)
-
-    jax.numpy.linalg.cholesky(jax.numpy.eye(2)).block_until_ready()
-    with threadpoolctl.threadpool_limits(1):
-        yield
 
 
 @pytest.fixture(scope="module", autouse=True)

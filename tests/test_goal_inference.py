@@ -31,21 +31,6 @@ DIRS = np.array([[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]) / np.sqrt(
 posterior = jax.jit(goal_posterior, static_argnums=(2, 3))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_blas_thread():
-    """One OpenBLAS thread while this module runs (belongs in conftest.py; see the report).
-
-    JAX's CPU Cholesky calls SciPy's OpenBLAS; with its default threads on this 2-core machine under
-    load one 132 x 132 factorisation took 0.1-0.3 s instead of ~1 ms (the ETH fit: 134-286 s -> 13 s).
-    """
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    import scipy.linalg  # noqa: F401  (load every OpenBLAS before limiting it)
-
-    jax.numpy.linalg.cholesky(jax.numpy.eye(2)).block_until_ready()
-    with threadpoolctl.threadpool_limits(1):
-        yield
-
-
 def hyper_of(speed=8.0, sigma_f=2.0, sigma_n=3.0, lengthscale=None) -> Hyper:
     """One draw, batch ``(G, 2)``: goal g's constant mean is ``speed * DIRS[g]`` px/step."""
     ls = np.full((G, 2, D), 1.5) if lengthscale is None else lengthscale

@@ -18,21 +18,6 @@ FRAME, HORIZON, ROBOT, ROBOT_GOAL, SAMPLES = 4325, 5, 75, 1, 8
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_blas_thread():
-    """One OpenBLAS thread while this module runs (belongs in conftest.py; see the report).
-
-    JAX's CPU Cholesky calls SciPy's OpenBLAS; with its default threads on this 2-core machine under
-    load one 132 x 132 factorisation took 0.1-0.3 s instead of ~1 ms (the ETH fit: 134-286 s -> 13 s).
-    """
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    import scipy.linalg  # noqa: F401  (load every OpenBLAS before limiting it)
-
-    jax.numpy.linalg.cholesky(jax.numpy.eye(2)).block_until_ready()
-    with threadpoolctl.threadpool_limits(1):
-        yield
-
-
 @pytest.fixture(scope="module")
 def config():
     return Config(map_restarts=0)

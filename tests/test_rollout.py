@@ -29,21 +29,6 @@ DESTINATIONS = np.array([[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]])
 G = len(DESTINATIONS)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_blas_thread():
-    """One OpenBLAS thread while this module runs (belongs in conftest.py; see the report).
-
-    JAX's CPU Cholesky calls SciPy's OpenBLAS; with its default threads on this 2-core machine under
-    load one 132 x 132 factorisation took 0.1-0.3 s instead of ~1 ms (the ETH fit: 134-286 s -> 13 s).
-    """
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    import scipy.linalg  # noqa: F401  (load every OpenBLAS before limiting it)
-
-    jax.numpy.linalg.cholesky(jax.numpy.eye(2)).block_until_ready()
-    with threadpoolctl.threadpool_limits(1):
-        yield
-
-
 def hand_hyper(num_draws: int = 1, *, speed=8.0, sigma_f=2.0, lengthscale=1.5, sigma_n=3.0) -> Hyper:
     """Hyperparameters ``(K, G, 2)``: goal g's constant mean points from the centre to g at ``speed``
     px/step; draw k scales every value by ``1 + 0.1 k`` (so draws differ)."""
