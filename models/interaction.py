@@ -77,7 +77,7 @@ class CollapsedGPMarginal(dist.Distribution):
         fn = self._batched(one)
         shape = tuple(sample_shape) + self.batch_shape
         keys = jax.random.split(key, max(1, int(np.prod(shape))))
-        flat_keys = keys.reshape((-1,) + self.batch_shape + keys.shape[-1:])
+        flat_keys = keys.reshape((-1,) + self.batch_shape + keys.shape[1:])  # typed or raw keys
         draws = jax.vmap(lambda k: fn(k, self.hyper, self.data))(flat_keys)
         return draws.reshape(shape + self.event_shape)
 

@@ -1,0 +1,138 @@
+"""The NUTS posterior of the interaction model as an ArviZ netCDF file (no pickle).
+
+The file is the ArviZ 1.x ``DataTree`` of :func:`crowdgp.inference.nuts_fit.fit_nuts` written with
+``DataTree.to_netcdf`` (h5netcdf), one netCDF group per ArviZ group:
+
+- ``posterior``: ``sigma_f``, ``sigma_n``, ``mean`` (chain, draw, goal, axis) and ``lengthscale``
+  (chain, draw, goal, axis, cell), px/step and neighbour counts;
+- ``sample_stats``: NUTS statistics per GP (chain, draw, goal, axis);
+- ``constant_data``: the collapsed training data (goal, axis, distinct[, cell]) and the goal
+  positions, so that "own+train" conditioning needs no refit and no scene (we store rather than
+  refit: 0.2 MB, and a reloaded posterior is then usable on its own).
+
+Root attributes carry the config (JSON), the data SHA-256, the code version, package versions,
+the file format version and a SHA-256 over the posterior and constant-data arrays, so a truncated,
+tampered or incompatible file raises :class:`~crowdgp.errors.ModelFileError`. It also opens with
+``arviz.from_netcdf(path)`` (= ``xarray.open_datatree``) for any ArviZ analysis.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import xarray as xr
+
+from crowdgp.atomic import atomic_path
+from crowdgp.config import Config
+from crowdgp.errors import ConfigError, ModelFileError
+from crowdgp.inference.map_fit import InteractionFit
+from crowdgp.models.gp import Hyper
+from crowdgp.provenance import stamp
+
+KIND = "crowdgp.interaction_posterior"
+FORMAT_VERSION = 1
+_HASHED_GROUPS = ("posterior", "constant_data")
+
+
+def content_hash(tree: xr.DataTree) -> str:
+    """SHA-256 over every array of the hashed groups (names, dtypes, shapes, bytes)."""
+    digest = hashlib.sha256()
+    for group in _HASHED_GROUPS:
+        ds = tree[group].to_dataset()
+        for name in sorted(ds.data_vars):
+            arr = np.ascontiguousarray(ds[name].values)
+            digest.update(f"{group}/{name}".encode())
+            digest.update(str(arr.dtype).encode())
+            digest.update(str(arr.shape).encode())
+            digest.update(arr.tobytes())
+    return digest.hexdigest()
+
+
+def save_posterior(path: str | Path, tree: xr.DataTree, config: Config, data_hash: str,
+                   destinations_px=None) -> Path:
+    """Write the posterior ``tree`` atomically to ``path`` with provenance attributes."""
+    path = Path(path)
+    tree = tree.copy()
+    if destinations_px is not None:
+        dest = np.asarray(destinations_px, dtype=np.float64)
+        cd = tree["constant_data"].to_dataset()
+        cd["goal_x_px"] = ("goal", dest[:, 0])
+        cd["goal_y_px"] = ("goal", dest[:, 1])
+        tree["constant_data"] = xr.DataTree(cd)
+    prov = stamp(config, data_hash)
+    tree.attrs.update(
+        kind=KIND,
+        format_version=FORMAT_VERSION,
+        config=json.dumps(prov["config"], sort_keys=True),
+        data_sha256=data_hash,
+        code_version=prov["code_version"],
+        packages=json.dumps(prov["packages"], sort_keys=True),
+    )
+    tree.attrs["content_sha256"] = content_hash(tree)
+    with atomic_path(path) as tmp:
+        tree.to_netcdf(tmp, engine="h5netcdf")
+    return path
+
+
+class LoadedPosterior(NamedTuple):
+    """A posterior file read back.
+
+    Attributes:
+        tree: the ArviZ ``DataTree`` (loaded into memory; the file is closed).
+        fit: :class:`InteractionFit` at the posterior median with the stored training data.
+        config: the config it was sampled with. data_hash, code_version: provenance.
+        destinations_px: ``(G, 2)`` goal positions (NaN if they were not stored).
+    """
+
+    tree: xr.DataTree
+    fit: InteractionFit
+    config: Config
+    data_hash: str
+    code_version: str
+    destinations_px: np.ndarray
+
+    def hyper_draws(self, num_draws: int | None = None) -> Hyper:
+        """Hyperparameters with a leading draw axis (see :func:`~crowdgp.inference.nuts_fit.hyper_draws`)."""
+        from crowdgp.inference.nuts_fit import hyper_draws
+
+        return hyper_draws(self.tree, num_draws)
+
+
+def load_posterior(path: str | Path) -> LoadedPosterior:
+    """Read a posterior file; a clear :class:`ModelFileError` if it is not a whole crowdgp posterior."""
+    from crowdgp.inference.nuts_fit import median_fit
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: posterior file does not exist")
+    try:
+        with xr.open_datatree(path, engine="h5netcdf") as handle:
+            tree = handle.load()
+    except Exception as exc:  # h5py/xarray raise many types for a broken file
+        raise ModelFileError(f"{path}: not a readable netCDF posterior file ({type(exc).__name__}: {exc})") from None
+    if tree.attrs.get("kind") != KIND:
+        raise ModelFileError(f"{path}: not a crowdgp interaction posterior (kind={tree.attrs.get('kind')!r})")
+    version = int(tree.attrs.get("format_version", -1))
+    if version != FORMAT_VERSION:
+        raise ModelFileError(f"{path}: posterior format version {version}, this crowdgp reads "
+                             f"version {FORMAT_VERSION}; sample it again")
+    missing = [g for g in ("posterior", "sample_stats", "constant_data") if g not in tree.children]
+    if missing:
+        raise ModelFileError(f"{path}: missing groups {missing}")
+    if tree.attrs.get("content_sha256") != content_hash(tree):
+        raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
+    try:
+        config = Config.from_json(tree.attrs["config"])
+    except (KeyError, ConfigError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    cd = tree["constant_data"]
+    if "goal_x_px" in cd:
+        dest = np.stack([cd["goal_x_px"].values, cd["goal_y_px"].values], axis=1)
+    else:
+        dest = np.full((cd.sizes["goal"], 2), np.nan)
+    fit = median_fit(tree, jitter=config.jitter)
+    return LoadedPosterior(tree, fit, config, str(tree.attrs["data_sha256"]), str(tree.attrs["code_version"]), dest)

@@ -1,0 +1,336 @@
+"""Full Bayes for the 2G interaction GPs: NUTS over their hyperparameters (Vemula et al. 2017, eq. 4).
+
+The target is the posterior of :func:`crowdgp.models.interaction.interaction_model` with the weak
+priors (``prior="weak"``; flat priors are improper and never sampled). Its observed site is the exact
+collapsed marginal likelihood (eq. 4 on distinct grids, :mod:`crowdgp.models.gp`), which is what
+makes each gradient cheap: one ``U x U`` Cholesky per GP with ``U`` distinct grids instead of the raw
+pairs (ETH, 50 training pedestrians: 1109 pairs, at most 132 distinct grids per goal).
+
+One sampler per GP
+------------------
+The priors and the likelihood of the ``2G`` GPs share no parameter, so the joint posterior is the
+product of ``2G`` independent posteriors. We run NumPyro's ``NUTS`` + ``MCMC`` on the *same* model,
+once per GP, with that GP's data sliced to batch ``(1, 1)`` and trimmed to its own distinct grids.
+This is the same target as one joint run, but (measured on ETH, 2-core CPU, BLAS on one thread):
+
+- no padding: goal 0 has 132 distinct grids, goals 1-3 have 63, 15, 28; the joint model pads
+  every goal to 132, so a joint gradient costs ~2x the sum of the per-GP ones;
+- every GP gets its own step size, mass matrix and tree depth: a joint 152-dimensional run adapted
+  one step size (0.27) to the hardest GP, 15 leapfrog steps per iteration for all eight.
+
+Each per-GP run is converted with ``arviz.from_numpyro`` (coords/dims ``goal``, ``axis``, ``cell``)
+and the eight trees are concatenated along ``goal`` and ``axis``; ``sample_stats`` (divergences,
+tree depth, energy, step size) thus keep ``goal``/``axis`` dims: each sampler is diagnosed on its own.
+
+BLAS threads
+------------
+On this 2-core machine OpenBLAS' own threads made a 132 x 132 Cholesky take 200-500 ms instead of
+0.2 ms whenever the CPU was shared (measured with numpy and jax alike). Sampling therefore runs
+under ``threadpoolctl.threadpool_limits(1, "blas")``. The same holds for every LAPACK-heavy part of
+crowdgp: setting ``OPENBLAS_NUM_THREADS=1`` in the environment is the robust global fix.
+
+Keys are explicit: GP ``(g, a)`` samples with ``jax.random.fold_in(key, 2 g + a)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+from numpy.typing import NDArray
+
+from crowdgp.config import Config
+from crowdgp.inference.map_fit import AXES, InteractionFit, collapse_goal_data, log_marginal
+from crowdgp.inference.predictors import register
+from crowdgp.models.features import GoalData, Split
+from crowdgp.models.gp import Collapsed, Hyper
+from crowdgp.models.interaction import interaction_model
+from crowdgp.scene import Scene
+
+SITES = ("sigma_f", "lengthscale", "sigma_n", "mean")
+CHAIN_METHODS = ("sequential", "vectorized")
+EXTRA_FIELDS = ("num_steps", "diverging", "energy", "potential_energy", "accept_prob", "adapt_state.step_size")
+
+
+class NutsFit(NamedTuple):
+    """Result of :func:`fit_nuts`.
+
+    Attributes:
+        posterior: ArviZ ``DataTree`` with groups ``posterior`` (sites with dims chain, draw, goal,
+            axis[, cell]), ``sample_stats`` (chain, draw, goal, axis) and ``constant_data`` (the
+            collapsed training data, dims goal, axis, distinct[, cell]).
+        fit: an :class:`InteractionFit` at the posterior median (for "own+train" conditioning, the
+            learned-behaviour figure and MAP-shaped consumers); ``converged`` is "R-hat <= 1.01 and
+            no divergence" per GP, ``objective`` is NaN (no optimum).
+        seconds: ``(G, 2)`` wall time of each GP's sampler (compilation included), s.
+        wall_seconds: total wall time, s.
+    """
+
+    posterior: xr.DataTree
+    fit: InteractionFit
+    seconds: NDArray[np.float64]
+    wall_seconds: float
+
+
+def blas_one_thread():
+    """Limit BLAS to one thread (see module docstring); loads LAPACK first so the limit sticks."""
+    from threadpoolctl import threadpool_limits
+
+    jnp.linalg.cholesky(jnp.eye(2)).block_until_ready()  # jaxlib loads scipy's OpenBLAS lazily
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def trim_one(data: Collapsed, g: int, a: int, trim: bool = True) -> Collapsed:
+    """GP ``(g, a)``'s collapsed data with batch ``(1, 1)``, cut to its real distinct grids.
+
+    :func:`crowdgp.models.gp.collapse` pads at the end, so the real entries are a prefix. With
+    ``trim=False`` the padding is kept (masked entries change nothing).
+    """
+    n = int(np.asarray(data.mask)[g, a].sum()) if trim else data.mask.shape[-1]
+    return jax.tree.map(lambda x: x[g : g + 1, a : a + 1, :n], data)
+
+
+def make_mcmc(*, mean_function: str, jitter: float, num_chains: int, num_warmup: int, num_samples: int,
+              target_accept: float, max_tree_depth: int, chain_method: str, progress: bool):
+    """A NumPyro ``MCMC`` over :func:`interaction_model` with ``jit_model_args=True``.
+
+    The data are traced arguments, so one ``MCMC`` runs every GP whose trimmed data have the same
+    shape (both axes of a goal) with one compilation (compilation is ~10-60 s of a GP's time here).
+    """
+    from numpyro.infer import MCMC, NUTS, init_to_median
+
+    model = functools.partial(interaction_model, mean_function=mean_function, prior="weak", jitter=jitter)
+    kernel = NUTS(model, target_accept_prob=target_accept, max_tree_depth=max_tree_depth,
+                  init_strategy=init_to_median(num_samples=15))
+    return MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                chain_method=chain_method, progress_bar=progress, jit_model_args=True)
+
+
+def run_one(mcmc, data_one: Collapsed, key):
+    """Sample one GP (data batch ``(1, 1)``) with ``mcmc``; returns ``mcmc``."""
+    mcmc.run(key, data_one, extra_fields=EXTRA_FIELDS)
+    return mcmc
+
+
+def _to_tree(mcmc, g: int, a: int, num_cells: int) -> tuple[xr.Dataset, xr.Dataset]:
+    """One GP's MCMC -> (posterior, sample_stats) Datasets with goal/axis dims of length 1."""
+    import arviz_base
+
+    dims = {"sigma_f": ["goal", "axis"], "sigma_n": ["goal", "axis"], "mean": ["goal", "axis"],
+            "lengthscale": ["goal", "axis", "cell"], "velocity": ["goal", "axis", "distinct"]}
+    coords = {"goal": [g], "axis": [AXES[a]], "cell": np.arange(num_cells)}
+    tree = arviz_base.from_numpyro(mcmc, coords=coords, dims=dims)
+    post = tree["posterior"].to_dataset()
+    stats = tree["sample_stats"].to_dataset()
+    stats = stats.expand_dims({"goal": [g], "axis": [AXES[a]]}).transpose("chain", "draw", "goal", "axis", ...)
+    return post, stats
+
+
+def _train_dataset(data: Collapsed) -> xr.Dataset:
+    gc = ("goal", "axis", "distinct")
+    return xr.Dataset(
+        {
+            "train_inputs": (gc + ("cell",), np.asarray(data.inputs), {"units": "neighbour count"}),
+            "train_mean": (gc, np.asarray(data.mean), {"units": "px/step"}),
+            "train_counts": (gc, np.asarray(data.counts)),
+            "train_within_ss": (gc, np.asarray(data.within_ss), {"units": "px^2/step^2"}),
+            "train_mask": (gc, np.asarray(data.mask).astype(np.int8)),
+        },
+        coords={"goal": np.arange(data.inputs.shape[0]), "axis": list(AXES),
+                "cell": np.arange(data.inputs.shape[-1]), "distinct": np.arange(data.inputs.shape[2])},
+    )
+
+
+def collapsed_from_tree(tree: xr.DataTree) -> Collapsed:
+    """The collapsed training data stored in ``constant_data`` (batch ``(G, 2)``)."""
+    cd = tree["constant_data"]
+    j = jnp.asarray
+    return Collapsed(
+        inputs=j(cd["train_inputs"].values), mean=j(cd["train_mean"].values),
+        counts=j(cd["train_counts"].values), within_ss=j(cd["train_within_ss"].values),
+        mask=j(cd["train_mask"].values.astype(bool)),
+    )
+
+
+def hyper_draws(tree: xr.DataTree, num_draws: int | None = None) -> Hyper:
+    """Posterior hyperparameters with a leading draw axis ``K`` (batch ``(K, G, 2)``).
+
+    ``K = chains x draws`` (chain-major), or ``num_draws`` draws evenly spaced over that flattened
+    axis (deterministic thinning: every chain contributes, no key needed). ``num_draws`` larger
+    than the posterior is an error.
+    """
+    post = tree["posterior"]
+    stacked = {}
+    for name in SITES:
+        da = post[name]
+        order = ["chain", "draw", "goal", "axis"] + (["cell"] if "cell" in da.dims else [])
+        arr = np.asarray(da.transpose(*order).values)
+        stacked[name] = arr.reshape((-1,) + arr.shape[2:])
+    total = stacked["sigma_f"].shape[0]
+    if num_draws is not None:
+        if not 1 <= num_draws <= total:
+            raise ValueError(f"num_draws must be in 1..{total} (chains x draws), got {num_draws}")
+        idx = np.round(np.linspace(0, total - 1, num_draws)).astype(int)
+        stacked = {k: v[idx] for k, v in stacked.items()}
+    return Hyper(*(jnp.asarray(stacked[name]) for name in SITES))
+
+
+def median_fit(tree: xr.DataTree, jitter: float = 1e-8) -> InteractionFit:
+    """An :class:`InteractionFit` at the per-parameter posterior median (see :class:`NutsFit`)."""
+    import arviz_stats
+
+    post = tree["posterior"]
+    med = {name: post[name].median(("chain", "draw")) for name in SITES}
+    hyper = Hyper(
+        sigma_f=jnp.asarray(med["sigma_f"].transpose("goal", "axis").values),
+        lengthscale=jnp.asarray(med["lengthscale"].transpose("goal", "axis", "cell").values),
+        sigma_n=jnp.asarray(med["sigma_n"].transpose("goal", "axis").values),
+        mean=jnp.asarray(med["mean"].transpose("goal", "axis").values),
+    )
+    data = collapsed_from_tree(tree)
+    rhat = arviz_stats.rhat(post.to_dataset()[list(SITES)])
+    worst = np.max(np.stack([rhat[n].transpose("goal", "axis", ...).values.reshape(*hyper.sigma_f.shape, -1).max(-1)
+                             for n in SITES]), axis=0)
+    div = tree["sample_stats"]["diverging"].sum(("chain", "draw")).transpose("goal", "axis").values
+    ok = (worst <= 1.01) & (div == 0)
+    cd = tree["constant_data"]
+    g_n = hyper.sigma_f.shape[0]
+    return InteractionFit(
+        hyper=hyper,
+        data=data,
+        log_marginal=log_marginal(hyper, data, jitter),
+        objective=np.full((g_n, 2), np.nan),
+        converged=np.asarray(ok),
+        num_peds=np.asarray(cd["num_peds"].values) if "num_peds" in cd else np.zeros(g_n, np.int64),
+        num_pairs=np.asarray(cd["num_pairs"].values) if "num_pairs" in cd else np.zeros(g_n, np.int64),
+        num_distinct=np.asarray(data.mask).sum(-1)[:, 0].astype(np.int64),
+        mean_function=str(tree.attrs.get("mean_function", "constant")),
+        prior="weak",
+    )
+
+
+def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, num_warmup: int = 1000,
+             num_samples: int = 1000, target_accept: float = 0.8, max_tree_depth: int = 10,
+             chain_method: str = "sequential", progress: bool = False, trim: bool = True) -> NutsFit:
+    """Sample the hyperparameter posterior of every GP with NUTS (weak priors).
+
+    Args:
+        goal_data: training pairs by true goal (:func:`crowdgp.models.features.pairs_by_goal`).
+        config: model options (``mean_function``, ``jitter``); ``config.prior`` is ignored: NUTS
+            always uses the weak priors.
+        key: a ``jax.random.key``; GP ``(g, a)`` uses ``fold_in(key, 2 g + a)``.
+        num_chains, num_warmup, num_samples: per GP. target_accept: NUTS' target acceptance
+            probability (raise towards 0.95 if there are divergences).
+        chain_method: ``"sequential"`` (default; faster on a CPU, see the report) or
+            ``"vectorized"`` (chains ``vmap``-ed in one program).
+        progress: NumPyro's progress bar and a line per GP.
+        trim: cut each GP's data to its own distinct grids (default; one compilation per distinct
+            size). ``False``: every GP keeps the padding to the largest goal, one compilation for
+            all: cheaper for tiny runs (smoke tests), slower for long ones.
+    """
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
+    for name, value in (("num_chains", num_chains), ("num_warmup", num_warmup), ("num_samples", num_samples)):
+        if int(value) != value or value < (0 if name == "num_warmup" else 1):
+            raise ValueError(f"{name} must be a {'non-negative' if name == 'num_warmup' else 'positive'} integer, got {value}")
+    if not 0.0 < target_accept < 1.0:
+        raise ValueError(f"target_accept must be in (0, 1), got {target_accept}")
+    data = collapse_goal_data(goal_data)
+    g_n, _, _, num_cells = data.inputs.shape
+    seconds = np.zeros((g_n, 2))
+    posts, stats = [], []
+    t_all = time.perf_counter()
+    samplers = {}  # one MCMC (one compilation) per trimmed data shape
+    with blas_one_thread():
+        for g in range(g_n):
+            row_p, row_s = [], []
+            for a in range(2):
+                t0 = time.perf_counter()
+                one = trim_one(data, g, a, trim)
+                shape = one.inputs.shape
+                if shape not in samplers:
+                    samplers[shape] = make_mcmc(
+                        mean_function=config.mean_function, jitter=config.jitter, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
+                        target_accept=target_accept, max_tree_depth=max_tree_depth,
+                        chain_method=chain_method, progress=progress,
+                    )
+                mcmc = run_one(samplers[shape], one, jax.random.fold_in(key, 2 * g + a))
+                p, s = _to_tree(mcmc, g, a, num_cells)
+                seconds[g, a] = time.perf_counter() - t0
+                if progress:
+                    print(f"goal {g} axis {AXES[a]}: {int(s['diverging'].sum())} divergences, "
+                          f"{seconds[g, a]:.1f} s", flush=True)
+                row_p.append(p)
+                row_s.append(s)
+            posts.append(xr.concat(row_p, dim="axis"))
+            stats.append(xr.concat(row_s, dim="axis"))
+    posterior = xr.concat(posts, dim="goal")
+    if config.mean_function == "zero":
+        posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
+    sample_stats = xr.concat(stats, dim="goal").assign_coords(axis=np.asarray(AXES))
+    const = _train_dataset(data)
+    const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
+    const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
+    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const})
+    tree.attrs.update(
+        inference="NUTS (numpyro), one sampler per GP", mean_function=config.mean_function, prior="weak",
+        num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
+        target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
+    )
+    wall = time.perf_counter() - t_all
+    return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall)
+
+
+def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int = 4, num_warmup: int = 1000,
+                 num_samples: int = 1000, target_accept: float = 0.8, seed: int = 0,
+                 chain_method: str = "sequential", progress: bool = True, trim: bool = True) -> NutsFit:
+    """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`."""
+    from crowdgp.models.features import pairs_by_goal, train_split
+
+    split = train_split(scene, config.num_train)
+    goal_data = pairs_by_goal(scene, config, split.train_ids)
+    return fit_nuts(goal_data, config, key=jax.random.key(seed), num_chains=num_chains,
+                    num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
+                    chain_method=chain_method, progress=progress, trim=trim)
+
+
+@register("ours_nuts")
+def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: str | xr.DataTree | NutsFit | None = None,
+                    fit: InteractionFit | None = None, num_draws: int | None = None):
+    """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).
+
+    Args:
+        posterior: a posterior file path (:mod:`crowdgp.posteriorfile`), its ``DataTree``, or a
+            :class:`NutsFit`; ``None`` samples one now with the defaults (slow: minutes).
+        fit: ignored (the registry passes the MAP fit to every ``ours*`` method); the training
+            data for "own+train" conditioning comes from the posterior file.
+        num_draws: ``K``; default ``min(config.num_samples, chains x draws)`` (one draw per
+            trajectory sample; with fewer draws than samples, sample ``s`` uses draw ``s mod K``).
+    """
+    from crowdgp.inference.ours_predictor import OursPredictor
+
+    del fit
+    if posterior is None:
+        posterior = run_nuts_fit(scene, config, progress=False)
+    if isinstance(posterior, NutsFit):
+        tree, point = posterior.posterior, posterior.fit
+    else:
+        if not isinstance(posterior, xr.DataTree):
+            from crowdgp.posteriorfile import load_posterior
+
+            loaded = load_posterior(posterior)
+            if loaded.data_hash != scene.data_hash:
+                from crowdgp.errors import ModelFileError
+
+                raise ModelFileError(f"{posterior}: sampled on data {loaded.data_hash[:12]}, "
+                                     f"this scene is {scene.data_hash[:12]}")
+            posterior = loaded.tree
+        tree, point = posterior, median_fit(posterior, jitter=config.jitter)
+    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
+    draws = hyper_draws(tree, num_draws or min(config.num_samples, total))
+    return OursPredictor(point, config, grid_mode="mean", name="ours_nuts", hyper_draws=draws)
