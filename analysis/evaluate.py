@@ -40,7 +40,7 @@ import csv
 import gzip
 import io
 import zlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -192,15 +192,46 @@ class _Collector:
         return {k: out[k] for k in COLUMNS}
 
 
+class ScoredItem(NamedTuple):
+    """What a :data:`PredictionSink` is told about one prediction (one (method, ``t0``[, robot])).
+
+    Attributes:
+        protocol, method: as in the rows.
+        scenario, robot_id: :data:`MISSING` where they do not apply (``full``).
+        t0_frame: the prediction frame. frame_index: its index in ``scene.frames``.
+        crowd: what the method saw (:func:`~crowdgp.inference.crowd.observe_crowd`).
+        scored: ``(N,)`` bool, agents whose truth is scored (the robot only in ``paper``).
+        truth_steps: ``(N,)`` number of true future positions (<= the longest horizon).
+        prediction: the method's :class:`Prediction` of the longest horizon (``None`` for a
+            method that predicts each horizon separately).
+    """
+
+    protocol: str
+    method: str
+    scenario: int
+    robot_id: int
+    t0_frame: int
+    frame_index: int
+    crowd: object
+    scored: NDArray[np.bool_]
+    truth_steps: NDArray[np.int64]
+    prediction: object
+
+
+#: called once per prediction with a :class:`ScoredItem` (e.g. to keep Monte Carlo samples)
+PredictionSink = Callable[[ScoredItem], None]
+
+
 def _predict_horizons(predictor: Predictor, crowd, horizons: Sequence[int], key):
-    """``{H: (H, N, 2) mean_px}``, reusing one rollout when the method allows it."""
+    """``({H: (H, N, 2) mean_px}, Prediction of the longest H or None)``, reusing one rollout
+    when the method allows it."""
     if predictor.horizon_independent:
         hmax = max(horizons)
-        mean = _checked(predictor, predictor.predict(crowd, hmax, key).mean_px, hmax, crowd)
-        return {h: mean[:h] for h in horizons}
-    return {
-        h: _checked(predictor, predictor.predict(crowd, h, key).mean_px, h, crowd) for h in horizons
-    }
+        pred = predictor.predict(crowd, hmax, key)
+        mean = _checked(predictor, pred.mean_px, hmax, crowd)
+        return {h: mean[:h] for h in horizons}, pred
+    means = {h: _checked(predictor, predictor.predict(crowd, h, key).mean_px, h, crowd) for h in horizons}
+    return means, None
 
 
 def _checked(predictor: Predictor, mean, horizon: int, crowd) -> NDArray[np.float64]:
@@ -237,6 +268,7 @@ def evaluate_paper(
     config: Config,
     *,
     progress: bool = True,
+    sink: PredictionSink | None = None,
 ) -> tuple[Rows, int]:
     """Rows of the ``paper`` protocol for one method and the number of scored pairs."""
     goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
@@ -251,9 +283,16 @@ def evaluate_paper(
         crowd = observe_crowd(scene, t0, universe=sc.ped_ids, robot=robot, robot_goal=goal)
         key = prediction_key(config.predict_seed, predictor.name, "paper", sc.index, robot, t0)
         truth_len = len(future_px(scene, col, fi, hmax))
-        for h, mean in _predict_horizons(predictor, crowd, config.horizons, key).items():
+        means, pred = _predict_horizons(predictor, crowd, config.horizons, key)
+        for h, mean in means.items():
             acc.add(h, sc.index, robot, robot, t0, mean[:, crowd.robot], fi, col, min(h, truth_len))
         acc.pairs += 1
+        if sink is not None:
+            scored = np.zeros(crowd.num_agents, bool)
+            scored[crowd.robot] = True
+            steps = np.zeros(crowd.num_agents, np.int64)
+            steps[crowd.robot] = truth_len
+            sink(ScoredItem("paper", predictor.name, sc.index, robot, t0, int(fi), crowd, scored, steps, pred))
     return acc.rows("paper", predictor.name, scene), acc.pairs
 
 
@@ -270,7 +309,8 @@ def full_frames(scene: Scene, config: Config) -> NDArray[np.int64]:
 
 
 def evaluate_full(
-    scene: Scene, predictor: Predictor, config: Config, *, progress: bool = True
+    scene: Scene, predictor: Predictor, config: Config, *, progress: bool = True,
+    sink: PredictionSink | None = None,
 ) -> tuple[Rows, int]:
     """Rows of the ``full`` protocol for one method and the number of scored pairs."""
     hmax = config.max_horizon
@@ -281,12 +321,15 @@ def evaluate_full(
         key = prediction_key(config.predict_seed, predictor.name, "full", MISSING, MISSING, t0)
         cols = [scene.ped_index(int(a)) for a in crowd.agent_ids]
         truth_len = [len(future_px(scene, c, fi, hmax)) for c in cols]
-        means = _predict_horizons(predictor, crowd, config.horizons, key)
+        means, pred = _predict_horizons(predictor, crowd, config.horizons, key)
         for h, mean in means.items():
             for i, (aid, col, m) in enumerate(zip(crowd.agent_ids, cols, truth_len)):
                 if m:
                     acc.add(h, MISSING, MISSING, int(aid), t0, mean[:, i], fi, col, min(h, m))
         acc.pairs += sum(1 for m in truth_len if m)
+        if sink is not None:
+            steps = np.asarray(truth_len, np.int64)
+            sink(ScoredItem("full", predictor.name, MISSING, MISSING, t0, int(fi), crowd, steps > 0, steps, pred))
     return acc.rows("full", predictor.name, scene), acc.pairs
 
 
@@ -298,6 +341,7 @@ def evaluate(
     protocols: Sequence[str] = PROTOCOLS,
     scenarios: Sequence[Scenario] | None = None,
     progress: bool = True,
+    sink: PredictionSink | None = None,
 ) -> Evaluation:
     """Run every method through every protocol; rows in the order (protocol, method, loop).
 
@@ -308,6 +352,8 @@ def evaluate(
         protocols: a subset of :data:`PROTOCOLS`.
         scenarios: the ``paper`` scenarios (default :func:`select_scenarios`).
         progress: show a tqdm bar per method and protocol.
+        sink: called with a :class:`ScoredItem` after every prediction (the Monte Carlo samples
+            behind the sample-based metrics are kept this way, :mod:`crowdgp.analysis.samples`).
     """
     unknown = set(protocols) - set(PROTOCOLS)
     if unknown:
@@ -323,9 +369,9 @@ def evaluate(
             continue
         for predictor in predictors:
             if protocol == "paper":
-                rows, n = evaluate_paper(scene, predictor, scenarios, config, progress=progress)
+                rows, n = evaluate_paper(scene, predictor, scenarios, config, progress=progress, sink=sink)
             else:
-                rows, n = evaluate_full(scene, predictor, config, progress=progress)
+                rows, n = evaluate_full(scene, predictor, config, progress=progress, sink=sink)
             parts.append(rows)
             pairs[(protocol, predictor.name)] = n
     return Evaluation(
