@@ -77,6 +77,22 @@ class Config:
     max_pairs: int = 64
     predict_seed: int = 0
 
+    # --- full Bayes (NUTS over the hyperparameters of every GP; ``--inference nuts``) ----------
+    #: chains per GP, warmup and kept draws per chain (the performance issue's 4 x (1000 + 1000))
+    nuts_chains: int = 4
+    nuts_warmup: int = 1000
+    nuts_draws: int = 1000
+    #: NUTS' target acceptance probability (raise towards 0.95 if there are divergences)
+    nuts_target_accept: float = 0.8
+    nuts_max_tree_depth: int = 10
+    nuts_seed: int = 0
+    #: posterior draws K used by a full-Bayes prediction; 0: one per Monte Carlo sample
+    #: (``min(num_samples, chains x draws)``), so every trajectory sample has its own draw
+    nuts_predict_draws: int = 0
+    #: sample-based metrics (``samples.nc``) of the ``full`` protocol keep prediction frames with
+    #: ``frame_index % sample_frame_stride == 0`` (every frame would be ~200 MB of samples)
+    sample_frame_stride: int = 10
+
     # --- IGP baseline (Trautman & Krause 2010, the paper's variant) ----------------------------
     igp_alpha: float = 0.99
     igp_h_px: float = 20.0
@@ -119,6 +135,15 @@ class Config:
             raise ConfigError(f"horizons must be strictly increasing, got {self.horizons}")
         _nonneg_int("min_pairs_for_goal", self.min_pairs_for_goal)
         _positive_int("max_pairs", self.max_pairs)
+        _positive_int("nuts_chains", self.nuts_chains)
+        _nonneg_int("nuts_warmup", self.nuts_warmup)
+        _positive_int("nuts_draws", self.nuts_draws)
+        if not 0.0 < self.nuts_target_accept < 1.0:
+            raise ConfigError(f"nuts_target_accept must be in (0, 1), got {self.nuts_target_accept}")
+        _positive_int("nuts_max_tree_depth", self.nuts_max_tree_depth)
+        _nonneg_int("nuts_seed", self.nuts_seed)
+        _nonneg_int("nuts_predict_draws", self.nuts_predict_draws)
+        _positive_int("sample_frame_stride", self.sample_frame_stride)
         if not 0.0 <= self.igp_alpha < 1.0:
             raise ConfigError(f"igp_alpha must be in [0, 1), got {self.igp_alpha}")
         _positive("igp_h_px", self.igp_h_px)
@@ -186,6 +211,10 @@ def quick_config() -> Config:
         num_scenarios=2,
         full_frame_stride=40,
         bootstrap_samples=50,
+        nuts_chains=2,
+        nuts_warmup=50,
+        nuts_draws=50,
+        sample_frame_stride=1,
     )
 
 
