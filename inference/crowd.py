@@ -89,16 +89,28 @@ def observe_crowd(
             observation of any crowd member).
 
     Raises:
-        DataError: an unknown frame, robot or goal, or no agent with two observations.
+        DataError: an unknown frame, robot, goal or universe id, an empty universe or one that
+            repeats an id, or no agent with two observations.
+        ValueError: ``max_history`` below 2, or ``robot_goal`` without ``robot``.
     """
+    if max_history is not None and (int(max_history) != max_history or max_history < 2):
+        raise ValueError(
+            f"max_history must be an integer >= 2 (a velocity needs two steps), got {max_history!r}"
+        )
     fi = scene.frame_index(frame)
     if fi == 0:
         raise DataError(scene.source / "obsmat.txt", f"frame {frame} is the first: no history")
-    cols = (
-        np.arange(scene.num_peds)
-        if universe is None
-        else np.asarray([scene.ped_index(int(p)) for p in universe])
-    )
+    if universe is None:
+        cols = np.arange(scene.num_peds)
+    else:
+        ids = np.asarray(universe).ravel()
+        if ids.size == 0:
+            raise DataError(scene.source / "obsmat.txt", "empty universe: no pedestrian to predict")
+        if len(np.unique(ids)) != ids.size:
+            raise DataError(
+                scene.source / "obsmat.txt", f"universe lists a pedestrian twice: {ids.tolist()}"
+            )
+        cols = np.asarray([scene.ped_index(int(p)) for p in ids], dtype=np.int64)
     # predicted agents: observed at t and t-1 (at least one earlier observation for a velocity)
     sel = cols[scene.present[fi, cols] & scene.present[fi - 1, cols]]
     if sel.size == 0:
@@ -121,7 +133,12 @@ def observe_crowd(
                 scene.source / "obsmat.txt",
                 f"robot {robot} is not observed at frame {frame} and the step before",
             )
-        if robot_goal is None or not 0 <= robot_goal < scene.num_goals:
+        if (
+            robot_goal is None
+            or isinstance(robot_goal, bool)
+            or int(robot_goal) != robot_goal
+            or not 0 <= robot_goal < scene.num_goals
+        ):
             raise DataError(
                 scene.source / "destinations.txt",
                 f"robot goal {robot_goal!r} is not one of the {scene.num_goals} destinations "

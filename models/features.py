@@ -19,11 +19,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from crowdgp.models.grids import frame_grids_numpy
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.errors import DataError
-from crowdgp.models.grids import frame_grids_numpy
 from crowdgp.scene import Scene
 
 
@@ -56,6 +56,16 @@ class Pairs(NamedTuple):
 
 
 def train_split(scene: Scene, num_train: int) -> Split:
+    """The first ``num_train`` pedestrians (first-appearance order) and the frame the test starts.
+
+    Raises:
+        DataError: ``num_train`` below 1, or leaving no test pedestrians or no test frames.
+    """
+    if int(num_train) != num_train or num_train < 1:
+        raise DataError(
+            scene.source / "obsmat.txt", f"num_train must be a positive integer, got {num_train!r}"
+        )
+    num_train = int(num_train)
     if num_train >= scene.num_peds:
         raise DataError(
             scene.source / "obsmat.txt",

@@ -149,9 +149,21 @@ def test_frame_and_id_must_be_non_negative_integers(folder, col, token, what):
     assert_names(read_error(folder), folder / "obsmat.txt", 7, what, "non-negative integer")
 
 
-def test_track_frames_go_backwards(folder):
+def test_rows_in_any_order_give_the_same_scene(folder):
+    """Each row names its frame and pedestrian: reversed rows are the same scene."""
+    sorted_scene = read_scene(folder)
     lines = obsmat_lines(folder)
-    prev = find_line(lines, 6, 1)  # ped 1: frames 0, 6, 12, ...
+    write_lines(folder, lines[::-1])
+    reversed_scene = read_scene(folder)
+    for name in ("frames", "ped_ids", "present", "px", "world"):
+        np.testing.assert_array_equal(getattr(reversed_scene, name), getattr(sorted_scene, name))
+    assert reversed_scene.frames_per_step == sorted_scene.frames_per_step
+
+
+def test_mistyped_frame_is_a_gap_at_its_line(folder):
+    """A frame typed out of sequence (ped 1: 0, 6, 3, 18, ...) is named at its own line."""
+    lines = obsmat_lines(folder)
+    first = find_line(lines, 0, 1)
     i = find_line(lines, 12, 1)
     lines[i] = set_field(lines[i], 0, "3")
     write_lines(folder, lines)
@@ -160,8 +172,9 @@ def test_track_frames_go_backwards(folder):
         folder / "obsmat.txt",
         i + 1,
         "pedestrian 1",
-        "frames go backwards",
-        f"3 after 6 on line {prev + 1}",
+        "gap of 3 frames",
+        f"from frame 0 (line {first + 1}) to frame 3 (line {i + 1})",
+        "expected 6",
     )
 
 
