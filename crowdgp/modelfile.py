@@ -109,6 +109,82 @@ class LoadedModel:
         self.destinations_px = destinations_px
 
 
+#: every variable of a model file and its dims
+_DIMS = {
+    "sigma_f": ("goal", "axis"),
+    "lengthscale": ("goal", "axis", "cell"),
+    "sigma_n": ("goal", "axis"),
+    "mean": ("goal", "axis"),
+    "log_marginal": ("goal", "axis"),
+    "objective": ("goal", "axis"),
+    "converged": ("goal", "axis"),
+    "num_peds": ("goal",),
+    "num_pairs": ("goal",),
+    "num_distinct": ("goal",),
+    "train_inputs": ("goal", "axis", "distinct", "cell"),
+    "train_mean": ("goal", "axis", "distinct"),
+    "train_counts": ("goal", "axis", "distinct"),
+    "train_within_ss": ("goal", "axis", "distinct"),
+    "train_mask": ("goal", "axis", "distinct"),
+    "goal_x_px": ("goal",),
+    "goal_y_px": ("goal",),
+}
+_ATTRS = ("mean_function", "prior", "data_sha256", "code_version")
+
+
+def format_version(attrs, path: Path, what: str, advice: str, expected: int = FORMAT_VERSION) -> int:
+    """The ``format_version`` attribute as an int; a clear error if it is missing or not one."""
+    value = attrs.get("format_version")
+    value = value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return int(value)
+    raise ModelFileError(
+        f"{path}: {what} format version {value!r} is not an integer, this crowdgp reads version "
+        f"{expected}; {advice}"
+    )
+
+
+def _validate(ds: xr.Dataset, path: Path) -> None:
+    """Variables, dims, attributes and values a model needs (a file whose checksum was recomputed
+    after an edit, or written by another tool, gets a clear error rather than a crash later)."""
+    from crowdgp.config import MEAN_FUNCTIONS, PRIOR_MODES
+
+    missing = [name for name in _DIMS if name not in ds.variables]
+    if missing:
+        raise ModelFileError(f"{path}: not a whole crowdgp model: missing variables {missing}")
+    for name, dims in _DIMS.items():
+        if ds[name].dims != dims:
+            raise ModelFileError(f"{path}: variable {name!r} has dims {ds[name].dims}, expected {dims}")
+    if ds.sizes["axis"] != 2 or ds.sizes["goal"] < 1 or ds.sizes["cell"] < 1:
+        raise ModelFileError(f"{path}: dims {dict(ds.sizes)}: expected axis=2 and goal, cell >= 1")
+    absent = [key for key in _ATTRS if key not in ds.attrs]
+    if absent:
+        raise ModelFileError(f"{path}: missing attributes {absent}")
+    if ds.attrs["mean_function"] not in MEAN_FUNCTIONS or ds.attrs["prior"] not in PRIOR_MODES:
+        raise ModelFileError(
+            f"{path}: unknown model options mean_function={ds.attrs['mean_function']!r}, "
+            f"prior={ds.attrs['prior']!r}"
+        )
+    for name in _DIMS:
+        values = ds[name].values
+        if not np.issubdtype(values.dtype, np.number):
+            raise ModelFileError(f"{path}: variable {name!r} is not numeric ({values.dtype})")
+        finite = np.isfinite(values)
+        if name == "objective":  # NaN where a fit has no objective (posterior medians)
+            finite |= np.isnan(values)
+        if not np.all(finite):
+            raise ModelFileError(f"{path}: variable {name!r} holds non-finite values")
+    for name in ("sigma_f", "lengthscale", "sigma_n"):
+        if not np.all(ds[name].values > 0):
+            raise ModelFileError(f"{path}: variable {name!r} must be positive (a GP hyperparameter)")
+    counts, mask = ds["train_counts"].values, ds["train_mask"].values
+    if not (np.all(np.isin(mask, (0, 1))) and np.all(counts >= 0) and np.all(mask.sum(-1) >= 1)):
+        raise ModelFileError(
+            f"{path}: invalid training data (mask must be 0/1 with one entry per GP at least, "
+            "counts non-negative)"
+        )
+
+
 def load_model(path: str | Path) -> LoadedModel:
     """Read a model file; a clear :class:`ModelFileError` if it is not a whole crowdgp model."""
     path = Path(path)
@@ -121,7 +197,7 @@ def load_model(path: str | Path) -> LoadedModel:
         raise ModelFileError(f"{path}: not a readable netCDF model file ({type(exc).__name__}: {exc})") from None
     if ds.attrs.get("kind") != KIND:
         raise ModelFileError(f"{path}: not a crowdgp interaction model (kind={ds.attrs.get('kind')!r})")
-    version = int(ds.attrs.get("format_version", -1))
+    version = format_version(ds.attrs, path, "model", "refit it")
     if version != FORMAT_VERSION:
         raise ModelFileError(
             f"{path}: model format version {version}, this crowdgp reads version {FORMAT_VERSION}; refit it"
@@ -131,8 +207,9 @@ def load_model(path: str | Path) -> LoadedModel:
         raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
     try:
         config = Config.from_json(ds.attrs["config"])
-    except (KeyError, ConfigError, json.JSONDecodeError) as exc:
+    except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:
         raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    _validate(ds, path)
     j = jnp.asarray
     hyper = Hyper(*(j(ds[name].values) for name in _HYPER))
     data = Collapsed(

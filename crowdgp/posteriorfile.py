@@ -29,6 +29,7 @@ import xarray as xr
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
 from crowdgp.errors import ConfigError, ModelFileError
+from crowdgp.modelfile import format_version as _format_version
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.models.gp import Hyper
 from crowdgp.provenance import stamp
@@ -102,6 +103,36 @@ class LoadedPosterior(NamedTuple):
         return hyper_draws(self.tree, num_draws)
 
 
+#: what :func:`load_posterior` needs in each group (name -> leading dims)
+_NEEDED = {
+    "posterior": {"sigma_f": ("chain", "draw", "goal", "axis"), "sigma_n": ("chain", "draw", "goal", "axis"),
+                  "mean": ("chain", "draw", "goal", "axis"),
+                  "lengthscale": ("chain", "draw", "goal", "axis", "cell")},
+    "sample_stats": {"diverging": ("chain", "draw", "goal", "axis")},
+}
+
+
+def _validate(tree: xr.DataTree, path: Path) -> None:
+    """The posterior sites (finite, positive scales) and the NUTS statistics the loader reads."""
+    for group, needed in _NEEDED.items():
+        ds = tree[group].to_dataset()
+        missing = [name for name in needed if name not in ds.data_vars]
+        if missing:
+            raise ModelFileError(f"{path}: group {group!r} lacks variables {missing}")
+        for name, dims in needed.items():
+            if set(ds[name].dims) != set(dims):
+                raise ModelFileError(
+                    f"{path}: {group}/{name} has dims {ds[name].dims}, expected {dims}"
+                )
+    post = tree["posterior"].to_dataset()
+    for name in _NEEDED["posterior"]:
+        values = post[name].values
+        if not np.issubdtype(values.dtype, np.number) or not np.all(np.isfinite(values)):
+            raise ModelFileError(f"{path}: posterior/{name} holds non-finite or non-numeric values")
+        if name != "mean" and not np.all(values > 0):
+            raise ModelFileError(f"{path}: posterior/{name} must be positive (a GP hyperparameter)")
+
+
 def load_posterior(path: str | Path) -> LoadedPosterior:
     """Read a posterior file; a clear :class:`ModelFileError` if it is not a whole crowdgp posterior."""
     from crowdgp.inference.nuts_fit import median_fit
@@ -116,7 +147,7 @@ def load_posterior(path: str | Path) -> LoadedPosterior:
         raise ModelFileError(f"{path}: not a readable netCDF posterior file ({type(exc).__name__}: {exc})") from None
     if tree.attrs.get("kind") != KIND:
         raise ModelFileError(f"{path}: not a crowdgp interaction posterior (kind={tree.attrs.get('kind')!r})")
-    version = int(tree.attrs.get("format_version", -1))
+    version = _format_version(tree.attrs, path, "posterior", "sample it again", FORMAT_VERSION)
     if version != FORMAT_VERSION:
         raise ModelFileError(f"{path}: posterior format version {version}, this crowdgp reads "
                              f"version {FORMAT_VERSION}; sample it again")
@@ -127,8 +158,9 @@ def load_posterior(path: str | Path) -> LoadedPosterior:
         raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
     try:
         config = Config.from_json(tree.attrs["config"])
-    except (KeyError, ConfigError, json.JSONDecodeError) as exc:
+    except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:
         raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    _validate(tree, path)
     cd = tree["constant_data"]
     if "goal_x_px" in cd:
         dest = np.stack([cd["goal_x_px"].values, cd["goal_y_px"].values], axis=1)

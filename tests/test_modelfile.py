@@ -3,6 +3,9 @@ files, atomic writes."""
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import h5py
 import numpy as np
 import pytest
@@ -220,3 +223,150 @@ def test_failed_first_write_leaves_nothing(tmp_path, fit, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         save_model(tmp_path / "new.nc", fit, CONFIG, DATA_HASH, DEST)
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- hostile files (issue 7)
+
+
+def _rewrite(model_path, tmp_path, edit) -> str:
+    """Edit the dataset, recompute its checksum (a hand-made or foreign-tool file), load it."""
+    with xr.open_dataset(model_path, engine="h5netcdf") as handle:
+        ds = handle.load()
+    ds = edit(ds)
+    ds.attrs["content_sha256"] = _content_hash(ds)
+    out = tmp_path / "edited.nc"
+    ds.to_netcdf(out, engine="h5netcdf")
+    return _load_error(out)
+
+
+def _set(name, value):
+    def edit(ds):
+        arr = ds[name].values.copy()
+        arr.flat[0] = value
+        ds[name] = (ds[name].dims, arr)
+        return ds
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("edit", "words"),
+    [
+        (lambda ds: ds.drop_vars("sigma_n"), "missing variables ['sigma_n']"),
+        (lambda ds: ds.drop_vars(["train_mask", "num_peds"]), "missing variables"),
+        (lambda ds: ds.assign(sigma_f=(("axis", "goal"), ds["sigma_f"].values.T)), "dims"),
+        (lambda ds: ds.assign(lengthscale=ds["lengthscale"].isel(cell=0)), "dims"),
+        (_set("sigma_f", np.nan), "'sigma_f' holds non-finite"),
+        (_set("lengthscale", np.inf), "'lengthscale' holds non-finite"),
+        (_set("sigma_n", -0.5), "'sigma_n' must be positive"),
+        (_set("lengthscale", 0.0), "'lengthscale' must be positive"),
+        (_set("train_mask", 2), "invalid training data"),
+        (_set("train_counts", -1.0), "invalid training data"),
+        (lambda ds: ds.assign_attrs(mean_function="quadratic"), "unknown model options"),
+        (lambda ds: ds.drop_attrs(deep=False).assign_attrs(
+            {k: v for k, v in ds.attrs.items() if k != "prior"}), "missing attributes ['prior']"),
+    ],
+    ids=["no-sigma_n", "two-missing", "transposed", "lengthscale-2d", "nan", "inf", "negative-noise",
+         "zero-lengthscale", "mask-2", "negative-count", "mean-function", "no-prior"],
+)
+def test_wrong_variables_with_a_consistent_checksum(model_path, tmp_path, edit, words):
+    msg = _rewrite(model_path, tmp_path, edit)
+    assert str(tmp_path / "edited.nc") in msg and words in msg, msg
+
+
+@pytest.mark.parametrize("version", ["1", 1.0, "one"])
+def test_format_version_of_another_type(model_path, version):
+    """A version attribute that is not an integer (a string, a float) is named, never int()-ed."""
+    with h5py.File(model_path, "r+") as fh:
+        fh.attrs["format_version"] = version
+    msg = _load_error(model_path)
+    assert "format version" in msg and "not an integer" in msg and repr(version) in msg
+
+
+def test_missing_format_version(model_path):
+    with h5py.File(model_path, "r+") as fh:
+        del fh.attrs["format_version"]
+    assert "format version None is not an integer" in _load_error(model_path)
+
+
+def test_truncated_at_every_tenth(model_path, tmp_path):
+    """Cut anywhere (header, metadata, data): always the clear error, never an h5py exception."""
+    data = model_path.read_bytes()
+    for k in range(1, 10):
+        cut = tmp_path / f"cut{k}.nc"
+        cut.write_bytes(data[: len(data) * k // 10])
+        msg = _load_error(cut)
+        assert str(cut) in msg and ("not a readable netCDF" in msg or "checksum" in msg), msg
+
+
+def test_posterior_file_errors(tmp_path):
+    """The posterior file: variables it needs and the version attribute are checked too."""
+    from crowdgp.posteriorfile import load_posterior, save_posterior
+
+    dims = ("chain", "draw", "goal", "axis")
+    shape = (1, 3, 2, 2)
+    post = xr.Dataset({"sigma_f": (dims, np.ones(shape)), "mean": (dims, np.zeros(shape)),
+                       "lengthscale": (dims + ("cell",), np.ones(shape + (4,)))})
+    tree = xr.DataTree.from_dict({
+        "/posterior": post,
+        "/sample_stats": xr.Dataset({"diverging": (dims, np.zeros(shape, bool))}),
+        "/constant_data": xr.Dataset({"num_peds": ("goal", [1, 2])}),
+    })
+    path = save_posterior(tmp_path / "post.nc", tree, CONFIG, DATA_HASH)
+    with pytest.raises(ModelFileError, match=r"posterior.*lacks variables \['sigma_n'\]"):
+        load_posterior(path)
+    with h5py.File(path, "r+") as fh:
+        fh.attrs["format_version"] = "1"
+    with pytest.raises(ModelFileError, match="posterior format version '1' is not an integer"):
+        load_posterior(path)
+
+
+# --------------------------------------------------------------------------- no pickle, no code
+
+
+PACKAGE_DIRS = ("crowdgp", "models", "inference", "analysis")
+#: what could run code or unpickle objects from a data file
+UNSAFE = re.compile(
+    r"\bpickle\b|cPickle|\bdill\b|joblib|cloudpickle|allow_pickle\s*=\s*True|\bshelve\b|\bmarshal\b"
+    r"|torch\.load|yaml\.(?:unsafe_)?load\(|\beval\(|\bexec\(|__import__|import_module\("
+    r"|engine\s*=\s*[\"'](?:pydap|zarr|pseudonetcdf)"
+)
+
+
+def _code_lines():
+    root = Path(__file__).resolve().parent.parent
+    for folder in PACKAGE_DIRS:
+        for path in sorted((root / folder).rglob("*.py")):
+            for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+                code = line.split("#", 1)[0]
+                yield path.relative_to(root).as_posix(), lineno, code
+
+
+def test_no_pickle_and_no_code_from_data_files():
+    """Nothing in the package unpickles or evaluates: files are netCDF, JSON, CSV and text.
+
+    Dynamic imports are allowed only of crowdgp's own modules: the CLI's table of subcommands
+    (module names are literals there) and ``__import__("crowdgp....")``.
+    ``np.load`` is only allowed with ``allow_pickle=False`` spelled out.
+    """
+    hits = [
+        (p, n, c.strip()) for p, n, c in _code_lines()
+        if UNSAFE.search(c) and not c.strip().startswith(('"""', "'")) and "no pickle" not in c
+    ]
+
+    def allowed(path: str, code: str) -> bool:  # imports of crowdgp's own modules by literal name
+        dynamic_import = "import_module(" in code or "__import__(" in code
+        own = path == "crowdgp/cli.py" or re.search(r"""__import__\(f?["']crowdgp\.""", code)
+        return dynamic_import and bool(own) and not re.search(r"pickle|eval\(|exec\(", code)
+
+    assert [h for h in hits if not allowed(h[0], h[2])] == []
+    loads = [(p, n, c.strip()) for p, n, c in _code_lines() if re.search(r"\bnp\.load\(|numpy\.load\(", c)]
+    assert all("allow_pickle=False" in c for _, _, c in loads), loads
+
+
+def test_netcdf_is_opened_only_with_h5netcdf():
+    """Every xarray open names the engine (no guessing a backend from the file's bytes)."""
+    opens = [(p, n, c.strip()) for p, n, c in _code_lines()
+             if re.search(r"\b(?:open_dataset|open_datatree|open_dataarray|load_dataset|open_mfdataset)\(", c)]
+    assert opens, "expected the model and posterior loaders here"
+    assert all('engine="h5netcdf"' in c for _, _, c in opens), opens
