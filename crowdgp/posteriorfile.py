@@ -29,8 +29,8 @@ import xarray as xr
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
 from crowdgp.errors import ConfigError, ModelFileError
-from crowdgp.modelfile import format_version as _format_version
 from crowdgp.inference.map_fit import InteractionFit
+from crowdgp.modelfile import format_version as _format_version
 from crowdgp.models.gp import Hyper
 from crowdgp.provenance import stamp
 
