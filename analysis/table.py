@@ -268,14 +268,60 @@ def _frame_flags(r: Rows, radius: float) -> tuple[NDArray, NDArray, NDArray]:
     return pred, true, agent[pair_order][pstarts]
 
 
+def validate_rows(rows: Rows, path: str | Path | None = None) -> None:
+    """Refuse prediction rows that would put NaN or inf into the table.
+
+    Args:
+        rows: columnar prediction rows. path: the file they were read from (row ``i`` is then line
+            ``i + 2``, after the header), named in the error.
+
+    Raises:
+        DataError: a non-finite ``pred_*``/``true_*`` value or a horizon/step below 1, naming the
+            row (method, protocol, agent, t0, step) and, with ``path``, the file and line.
+    """
+    n = len(rows["pred_x"])
+    bad = np.zeros(n, bool)
+    for name in ("pred_x", "pred_y", "true_x", "true_y"):
+        bad |= ~np.isfinite(np.asarray(rows[name], dtype=np.float64))
+    low = (np.asarray(rows["horizon"]) < 1) | (np.asarray(rows["step"]) < 1)
+    if not (bad.any() or low.any()):
+        return
+    i = int(np.flatnonzero(bad | low)[0])
+    what = (
+        "non-finite prediction or truth (pred_x={pred_x!r}, pred_y={pred_y!r}, true_x={true_x!r}, "
+        "true_y={true_y!r}): a method diverged or the file is damaged; no table is computed from it"
+        if bad[i]
+        else "horizon and step must be >= 1 (horizon={horizon!r}, step={step!r})"
+    ).format(**{k: rows[k][i].item() for k in ("pred_x", "pred_y", "true_x", "true_y", "horizon", "step")})
+    row = ", ".join(
+        f"{k}={rows[k][i]}" for k in ("protocol", "method", "units", "agent_id", "t0_frame", "step")
+    )
+    count = int((bad | low).sum())
+    raise DataError(path, f"prediction row ({row}): {what} [{count} such rows]",
+                    None if path is None else i + 2)
+
+
 def compute_table(rows: Rows, config: Config) -> list[TableRow]:
-    """Every row of ``table.csv`` from the prediction rows alone, in a fixed order."""
+    """Every row of ``table.csv`` from the prediction rows alone, in a fixed order.
+
+    Raises:
+        DataError: rows with NaN/inf predictions or truths (:func:`validate_rows`): no NaN
+            reaches a table.
+    """
+    validate_rows(rows)
     return error_rows(per_prediction(rows), config) + collision_table_rows(rows, config)
 
 
 def table_from_file(path: str | Path, config: Config) -> list[TableRow]:
-    """Recompute the table from a ``predictions.csv`` or ``predictions.csv.gz`` file."""
-    return compute_table(read_predictions(path), config)
+    """Recompute the table from a ``predictions.csv`` or ``predictions.csv.gz`` file.
+
+    Raises:
+        DataError: a malformed file (:func:`~crowdgp.analysis.evaluate.read_predictions`) or a
+            row with NaN/inf values, naming the file and line.
+    """
+    rows = read_predictions(path)
+    validate_rows(rows, path)
+    return compute_table(rows, config)
 
 
 def _fmt(value) -> str:

@@ -35,3 +35,7 @@ class ModelFileError(CrowdGPError, ValueError):
 
 class ConfigError(CrowdGPError, ValueError):
     """An invalid configuration value."""
+
+
+class CrowdGPWarning(UserWarning):
+    """A result that is computed but rests on little data or on a fit pinned at its bounds."""
