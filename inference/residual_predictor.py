@@ -1,8 +1,11 @@
 """crowdgp's own method behind the predictor interface: ``crowdgp``.
 
 Fit on the split's training pedestrians (neighbours counted among them too, frames before the
-test part), then goal inference and the joint rollout of :mod:`crowdgp.inference.residual_rollout`.
-The point prediction is the sample mean over ``config.num_samples`` samples.
+test part): the motion prior (:mod:`crowdgp.inference.residual_motion_fit`) and, when the GP
+correction is on (``opts.gp_gain > 0``) or the first attempt's dynamics are asked for
+(``opts.motion=False``), the heading-frame residual GP (:mod:`crowdgp.inference.residual_fit`).
+Then goal inference and the joint rollout of :mod:`crowdgp.inference.residual_rollout`. The
+point prediction is the sample mean over ``config.num_samples`` samples.
 """
 
 from __future__ import annotations
@@ -13,33 +16,55 @@ from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.predictors import Prediction, register
 from crowdgp.inference.residual_fit import ResidualFit, fit_on
-from crowdgp.inference.residual_rollout import residual_features, simulate_residual
+from crowdgp.inference.residual_motion_fit import MotionFit, fit_motion, motion_windows
+from crowdgp.inference.residual_rollout import (
+    motion_features,
+    residual_features,
+    simulate_motion,
+    simulate_residual,
+)
 from crowdgp.models.features import Split
 from crowdgp.models.residual_model import ResidualOptions
 from crowdgp.scene import Scene
 
+#: stride of the motion prior's training windows (every 2nd step: overlapping windows carry
+#: little new information and the fit's cost is linear in their number)
+MOTION_WINDOW_STRIDE = 2
+
 
 class ResidualPredictor:
-    """The heading-frame residual GP (MAP) with joint Monte Carlo rollouts.
+    """crowdgp (MAP) with joint Monte Carlo rollouts.
 
     Args:
-        fit: the fitted model (its options inside). config: grid size, window, samples.
-        name: the method's name in tables.
+        fit: the residual GP (``None`` allowed when ``opts.motion`` and ``opts.gp_gain == 0``).
+        config: grid size, window, samples. motion: the motion prior (needed when
+        ``opts.motion``). opts: model options (default: ``fit.opts``). name: the method's name.
     """
 
     horizon_independent = True  # the first H steps of a rollout do not depend on H
 
-    def __init__(self, fit: ResidualFit, config: Config, *, name: str = "crowdgp"):
+    def __init__(self, fit: ResidualFit | None, config: Config, *, motion: MotionFit | None = None,
+                 opts: ResidualOptions | None = None, name: str = "crowdgp"):
+        self.opts = opts if opts is not None else fit.opts
+        if self.opts.motion and motion is None:
+            raise ValueError("ResidualPredictor: opts.motion needs a motion fit")
+        if fit is None and (not self.opts.motion or self.opts.gp_gain > 0):
+            raise ValueError("ResidualPredictor: the GP fit is needed (motion off or gp_gain > 0)")
         self.fit = fit
+        self.motion = motion
         self.config = config
         self.name = name
 
     def rollout(self, crowd: Crowd, horizon: int, key):
-        feats = residual_features(crowd, self.fit.opts)
-        out = simulate_residual(
-            self.fit.predictor, feats, key, horizon=horizon, num_samples=self.config.num_samples,
-            opts=self.fit.opts, grid_size=self.config.grid_size, window_px=self.config.window_px,
-        )
+        feats = residual_features(crowd, self.opts)
+        kw = dict(horizon=horizon, num_samples=self.config.num_samples, opts=self.opts,
+                  grid_size=self.config.grid_size, window_px=self.config.window_px)
+        if self.opts.motion:
+            mfeats = motion_features(crowd, self.opts, feats.current.shape[0])
+            gp = self.fit.predictor if (self.fit is not None and self.opts.gp_gain > 0) else None
+            out = simulate_motion(self.motion.params, gp, feats, mfeats, key, **kw)
+        else:
+            out = simulate_residual(self.fit.predictor, feats, key, **kw)
         return feats, out
 
     def predict(self, crowd: Crowd, horizon: int, key) -> Prediction:
@@ -49,11 +74,24 @@ class ResidualPredictor:
         return Prediction(samples.mean(axis=0), samples, np.asarray(out.goal_posterior)[:n])
 
 
+def fit_motion_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+                  frame_stop: int | None = None) -> MotionFit:
+    """The motion prior's windows of ``ped_ids`` (horizon ``config.max_horizon``) and its MAP."""
+    w = motion_windows(scene, ped_ids, history_steps=opts.history_steps,
+                       velocity_window=opts.velocity_window, horizon=config.max_horizon,
+                       stride=MOTION_WINDOW_STRIDE, frame_stop=frame_stop,
+                       heading_frame=opts.heading_frame)
+    return fit_motion(w, use_speed=opts.motion_speed, use_pool=opts.motion_pool)
+
+
 @register("crowdgp")
 def build(scene: Scene, split: Split, config: Config, *, opts: ResidualOptions | None = None,
-          fit: ResidualFit | None = None) -> ResidualPredictor:
-    """Fit on ``split.train_ids`` (frames before ``split.test_start_frame``) unless ``fit`` given."""
+          fit: ResidualFit | None = None, motion: MotionFit | None = None) -> ResidualPredictor:
+    """Fit on ``split.train_ids`` (frames before ``split.test_start_frame``) unless fits are given."""
     opts = ResidualOptions() if opts is None else opts
-    if fit is None:
+    needs_gp = not opts.motion or opts.gp_gain > 0
+    if fit is None and needs_gp:
         fit = fit_on(scene, split.train_ids, split.train_ids, opts, config, split.test_start_frame)
-    return ResidualPredictor(fit, config)
+    if motion is None and opts.motion:
+        motion = fit_motion_on(scene, split.train_ids, opts, config, split.test_start_frame)
+    return ResidualPredictor(fit, config, motion=motion, opts=opts)

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import FAR_AWAY, bucket
 from crowdgp.inference.residual_fit import mean_velocity
+from crowdgp.inference.residual_motion_fit import frame_of_history
 from crowdgp.models.residual_model import (
     DTCPredictor,
     ResidualOptions,
@@ -46,6 +47,7 @@ from crowdgp.models.residual_model import (
     target_of,
     velocity_of,
 )
+from crowdgp.models.residual_motion import MotionParams, filter_history
 
 
 class ResidualFeatures(NamedTuple):
@@ -209,4 +211,119 @@ def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *
     pos0 = jnp.broadcast_to(feats.current, (num_samples, n, 2))
     steps0 = jnp.broadcast_to(feats.steps, (num_samples,) + feats.steps.shape)
     _, path = jax.lax.scan(step, (pos0, steps0, jnp.asarray(feats.steps_mask)), eps)
+    return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)
+
+
+# --- the motion-prior rollout (ResidualOptions.motion) -------------------------------------------
+
+
+class MotionFeatures(NamedTuple):
+    """Per padded agent: t-frame ``h0``, ``n0`` ``(N, 2)``; filter input ``hist (N, L, 2)``,
+    ``hist_mask (N, L)``; ``speed (N,)`` px/step (:func:`frame_of_history`)."""
+
+    h0: NDArray
+    n0: NDArray
+    hist: NDArray
+    hist_mask: NDArray
+    speed: NDArray
+
+
+def motion_features(crowd: Crowd, opts: ResidualOptions, n_pad: int) -> MotionFeatures:
+    """The motion prior's inputs of every agent (observed run ending at ``t`` only)."""
+    L = opts.history_steps
+    h0 = np.tile([1.0, 0.0], (n_pad, 1))
+    n0 = np.tile([0.0, 1.0], (n_pad, 1))
+    hist = np.zeros((n_pad, L, 2))
+    mask = np.zeros((n_pad, L), bool)
+    mask[:, -2:] = True  # padded agents: two observations at rest (a proper filtered state)
+    speed = np.zeros(n_pad)
+    t_len = crowd.history_px.shape[1]
+    for i in range(crowd.num_agents):
+        ob = crowd.observed[i]
+        start = t_len - int(np.argmin(ob[::-1])) if not ob.all() else 0
+        h0[i], n0[i], hist[i], mask[i], speed[i] = frame_of_history(
+            crowd.history_px[i, start:], L, opts.velocity_window, opts.heading_frame)
+    return MotionFeatures(h0, n0, hist, mask, speed)
+
+
+def antithetic_normal(key: Array, shape: tuple, dtype) -> Array:
+    """Standard normals of ``shape`` whose first axis is ``(eps, -eps)`` pairs (odd: one extra)."""
+    half = (shape[0] + 1) // 2
+    eps = jax.random.normal(key, (half,) + tuple(shape[1:]), dtype=dtype)
+    return jnp.concatenate([eps, -eps])[: shape[0]]
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
+def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
+                    mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
+                    opts: ResidualOptions, grid_size: int = 4,
+                    window_px: float = 80.0) -> ResidualRollout:
+    """Joint rollout with the motion prior and the GP correction (Algorithm 1 with this model).
+
+    Each agent's state ``(p, u, d)`` per axis of its ``t``-frame is drawn from the filtered
+    posterior of its history (:func:`crowdgp.models.residual_motion.filter_history`); for ``k =
+    1..H``: ``u <- u + w_u``, ``d <- phi d + w_d + beta c``, ``p <- p + u + d`` where ``c`` is the
+    GP's mean correction (``opts.gp_gain = beta``) at the agent's heading-frame grid of the same
+    sample's positions, goal and speed, rotated into the ``t``-frame; the reported position is
+    ``p + e`` (observation noise). Normals are antithetic over samples, so with ``beta = 0`` the
+    sample mean is the closed-form predictive mean. Goals are drawn once per sample from the
+    GP's goal posterior (uniform without the GP or the goal input).
+    """
+    n = feats.current.shape[0]
+    key_goal, key_init, key_step = jax.random.split(key, 3)
+    use_gp = pred is not None and opts.gp_gain > 0
+    num_goals = feats.destinations.shape[0]
+    if use_gp:
+        post = goal_posterior(pred, feats, opts, grid_size, window_px)
+    else:
+        post = jnp.full((n, num_goals), 1.0 / num_goals)
+        known = jax.nn.one_hot(jnp.maximum(feats.known_goal, 0), num_goals)
+        post = jnp.where(feats.known_goal[:, None] >= 0, known, post)
+    goals = jax.random.categorical(key_goal, jnp.log(post + 1e-300)[None], axis=-1,
+                                   shape=(num_samples, n))
+    goals = jnp.where(feats.known_goal[None] >= 0, feats.known_goal[None], goals)
+    goal_px = feats.destinations[goals]  # (S, N, 2)
+
+    params, mean, cov = jax.vmap(lambda h, m, s: filter_history(motion, h, m, s))(
+        mfeats.hist, mfeats.hist_mask, mfeats.speed)  # (N, 2), (N, 2, 3), (N, 2, 3, 3)
+    chol = jnp.linalg.cholesky(cov + 1e-9 * jnp.eye(3))
+    dt = feats.current.dtype
+    e0 = antithetic_normal(key_init, (num_samples, n, 2, 3), dt)
+    state0 = mean[None] + jnp.einsum("naij,snaj->snai", chol, e0)  # (S, N, 2, 3)
+    phi = params.phi  # (N, 2)
+    sd_u, sd_d, sd_r = jnp.sqrt(params.q_u), jnp.sqrt(params.q_d), jnp.sqrt(params.r)
+    h0, n0 = jnp.asarray(mfeats.h0), jnp.asarray(mfeats.n0)
+    origin = jnp.asarray(feats.current)
+    not_self = ~jnp.eye(n, dtype=bool)
+
+    def to_image(a):  # (S, N, 2) t-frame -> image
+        return a[..., :1] * h0 + a[..., 1:] * n0
+
+    def correction(pos, vel, gp):  # one sample: (N, 2) image -> (N, 2) t-frame
+        def one(i):
+            h, nn = heading(vel[i], opts.heading_frame)
+            grid = heading_grid(pos[i], h, nn, pos, feats.agent_mask & not_self[i], grid_size,
+                                window_px)
+            x = assemble_input(grid, pos[i], vel[i], gp[i], h, nn, opts)
+            mu, _ = dtc_predict_one(pred, x)
+            c = mu[0] * h + mu[1] * nn
+            return jnp.stack([c @ h0[i], c @ n0[i]])
+
+        return jax.vmap(one)(jnp.arange(n))
+
+    def step(state, eps):  # state (S, N, 2, 3); eps (3, S, N, 2)
+        p, u, d = state[..., 0], state[..., 1], state[..., 2]
+        if use_gp:
+            c = jax.vmap(correction)(origin + to_image(p), to_image(u + d), goal_px)
+        else:
+            c = jnp.zeros_like(p)
+        u = u + sd_u * eps[0]
+        d = phi * d + sd_d * eps[1] + opts.gp_gain * c
+        p = p + u + d
+        y = origin + to_image(p + sd_r * eps[2])
+        return jnp.stack([p, u, d], axis=-1), y
+
+    eps = antithetic_normal(key_step, (num_samples, horizon, 3, n, 2), dt)
+    eps = jnp.moveaxis(eps, 0, 2)  # (H, 3, S, N, 2)
+    _, path = jax.lax.scan(step, state0, eps)
     return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)

@@ -69,6 +69,13 @@ class ResidualOptions:
             chosen on the training folds).
         goal_pairs: latest own pairs used for goal inference.
         jitter: added to K_ZZ's diagonal, px^2/step^2.
+        motion: the rollout's dynamics are the damped-velocity motion prior of
+            :mod:`crowdgp.models.residual_motion` with the GP's mean as a correction (``False``:
+            the first attempt, velocity = recent mean + GP draw).
+        history_steps: L, observed positions the motion prior's filter reads.
+        motion_speed: the motion prior's innovations scale with the speed (``kappa``).
+        motion_pool: each agent's variances carry its own partially pooled multiplier.
+        gp_gain: beta, the multiplier of the GP correction in the motion rollout (0: no GP).
     """
 
     velocity_window: int = 3
@@ -82,8 +89,16 @@ class ResidualOptions:
     noise_scale: float = 1.0
     goal_pairs: int = 16
     jitter: float = 1e-6
+    motion: bool = True
+    history_steps: int = 8
+    motion_speed: bool = True
+    motion_pool: bool = True
+    gp_gain: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.history_steps < 2 or self.gp_gain < 0:
+            raise ValueError(f"history_steps must be >= 2 and gp_gain >= 0, got "
+                             f"{self.history_steps}, {self.gp_gain}")
         if self.velocity_window < 1:
             raise ValueError(f"velocity_window must be >= 1, got {self.velocity_window}")
         if self.target not in TARGETS:

@@ -1,0 +1,152 @@
+"""Training windows and the MAP fit of crowdgp's motion prior (:mod:`crowdgp.models.residual_motion`).
+
+Windows (:func:`motion_windows`): for each training pedestrian's observed steps before
+``frame_stop`` (consecutive rows of its track, as :func:`crowdgp.inference.residual_fit.residual_pairs`
+reads them) and every ``stride``-th step ``t`` with at least one earlier step: the last
+``history_steps`` positions up to ``z_t`` and the next ``horizon`` positions, both relative to
+``z_t`` in the heading frame of the mean of the last ``velocity_window`` steps before ``t``
+(:func:`frame_of_history`, also used at prediction time, so training and prediction read the
+past the same way).
+
+Fit (:func:`fit_motion`): the MAP of :func:`crowdgp.models.residual_motion.motion_model`'s log
+joint (``numpyro.infer.util.log_density``) with scipy's L-BFGS-B on the jitted value and gradient
+over unconstrained parameters (logit phi, log sigma_d, log sigma_u, log sigma_r, log kappa,
+log pool), best of :data:`STARTS`, as in
+:mod:`crowdgp.inference.residual_fit`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.optimize
+from numpy.typing import NDArray
+from numpyro.infer.util import log_density
+
+from crowdgp.models.residual_model import MIN_SPEED
+from crowdgp.models.residual_motion import MotionParams, motion_model, params_from_sites
+from crowdgp.scene import Scene
+
+
+class MotionWindows(NamedTuple):
+    """``hist (W, L, 2)``, ``hist_mask (W, L)``, ``speed (W,)`` px/step, ``future (W, H, 2)``,
+    ``future_mask (W, H)`` (px, heading frame, relative to ``z_t``); ``ped_ids (W,)``."""
+
+    hist: NDArray[np.float64]
+    hist_mask: NDArray[np.bool_]
+    speed: NDArray[np.float64]
+    future: NDArray[np.float64]
+    future_mask: NDArray[np.bool_]
+    ped_ids: NDArray[np.int64]
+
+
+class MotionFit(NamedTuple):
+    """MAP motion prior: ``params``, ``objective`` (log joint), ``converged``, ``num_windows``."""
+
+    params: MotionParams
+    objective: float
+    converged: bool
+    num_windows: int
+
+
+def frame_of_history(z: NDArray, history_steps: int, velocity_window: int,
+                     heading_frame: bool = True) -> tuple[NDArray, NDArray, NDArray, NDArray, float]:
+    """Heading frame and filter input of one observed run ``z (T, 2)`` px ending at ``z_t``.
+
+    Returns ``(h (2,), n (2,), hist (L, 2), mask (L,), speed)``: unit heading of the mean of the last
+    ``min(K, T-1)`` steps (image x axis when slower than ``MIN_SPEED`` or ``heading_frame`` is
+    off) and its normal; the last ``L`` positions relative to ``z_t`` as ``(along, lateral)``,
+    left-padded (mask false) when the run is shorter; the mean's speed px/step. Requires ``T >= 2``.
+    """
+    z = np.asarray(z, np.float64)
+    if len(z) < 2:
+        raise ValueError(f"frame_of_history: need at least 2 positions, got {len(z)}")
+    k = min(velocity_window, len(z) - 1)
+    u = (z[-1] - z[-1 - k]) / k
+    speed = float(np.hypot(*u))
+    h = u / speed if (heading_frame and speed > MIN_SPEED) else np.array([1.0, 0.0])
+    n = np.array([-h[1], h[0]])
+    rel = z[-history_steps:] - z[-1]
+    hist = np.zeros((history_steps, 2))
+    mask = np.zeros(history_steps, bool)
+    hist[history_steps - len(rel):] = np.stack([rel @ h, rel @ n], -1)
+    mask[history_steps - len(rel):] = True
+    return h, n, hist, mask, speed
+
+
+def motion_windows(scene: Scene, ped_ids: NDArray, *, history_steps: int, velocity_window: int,
+                   horizon: int, stride: int = 1, frame_stop: int | None = None,
+                   heading_frame: bool = True) -> MotionWindows:
+    """Training windows of ``ped_ids`` (module docstring)."""
+    stop = len(scene.frames) if frame_stop is None else scene.frame_index(frame_stop)
+    out = {k: [] for k in MotionWindows._fields}
+    for pid in ped_ids:
+        col = scene.ped_index(int(pid))
+        z = scene.px[np.flatnonzero(scene.present[:stop, col]), col]
+        for j in range(1, len(z) - 1, stride):
+            h, n, hist, mask, speed = frame_of_history(z[: j + 1], history_steps, velocity_window,
+                                                heading_frame)
+            fut = z[j + 1 : j + 1 + horizon] - z[j]
+            future = np.zeros((horizon, 2))
+            fmask = np.zeros(horizon, bool)
+            future[: len(fut)] = np.stack([fut @ h, fut @ n], -1)
+            fmask[: len(fut)] = True
+            for key, val in zip(MotionWindows._fields, (hist, mask, speed, future, fmask, int(pid))):
+                out[key].append(val)
+    if not out["hist"]:
+        raise ValueError("motion_windows: no pedestrian has 3 observed steps before frame_stop")
+    return MotionWindows(*(np.asarray(out[k]) for k in MotionWindows._fields))
+
+
+def _sites(u, use_speed: bool, use_pool: bool) -> dict:
+    out = {"phi": jax.nn.sigmoid(u[0:2]), "sigma_d": jnp.exp(u[2:4]), "sigma_u": jnp.exp(u[4:6]),
+           "sigma_r": jnp.exp(u[6:8])}
+    if use_speed:
+        out["kappa"] = jnp.exp(u[8:10])
+    if use_pool:
+        out["pool"] = jnp.exp(u[-1])
+    return out
+
+
+def _neg_log_joint(u, hist, hist_mask, speed, future, future_mask, use_speed, use_pool):
+    sites = _sites(u, use_speed, use_pool)
+    logp, _ = log_density(motion_model, (hist, hist_mask, speed, future, future_mask),
+                          {"use_speed": use_speed, "use_pool": use_pool}, sites)
+    return -logp
+
+
+_value_and_grad = jax.jit(jax.value_and_grad(_neg_log_joint),
+                          static_argnames=("use_speed", "use_pool"))
+
+#: L-BFGS-B starts (logit phi, log sigma_d, log sigma_u, log sigma_r): the likelihood has a second
+#: mode with white velocity jitter and no observation noise; the best of both starts is kept
+STARTS = ((1.0, np.log(0.5), np.log(0.1), np.log(1.0)), (4.0, np.log(0.3), np.log(0.05), np.log(1.5)))
+
+
+def fit_motion(windows: MotionWindows, use_speed: bool = True, use_pool: bool = True) -> MotionFit:
+    """MAP of the motion prior on ``windows`` (module docstring); ``use_speed``: fit ``kappa``,
+    ``use_pool``: fit the per-agent pooling ``pool``."""
+    args = tuple(jnp.asarray(a) for a in windows[:5])
+
+    def fun(u):
+        val, grad = _value_and_grad(jnp.asarray(u), *args, use_speed=use_speed, use_pool=use_pool)
+        if not np.isfinite(float(val)):
+            return 1e30, np.zeros_like(u)
+        return float(val), np.asarray(grad, np.float64)
+
+    bounds = [(-8.0, 12.0)] * 2 + [(np.log(1e-4), np.log(1e2))] * (6 + 2 * use_speed)
+    bounds += [(np.log(1e-2), np.log(1e4))] * use_pool
+    best = None
+    for start in STARTS:
+        u0 = np.concatenate([np.repeat(start, 2)] + ([np.log([0.5, 0.5])] if use_speed else [])
+                            + ([np.log([5.0])] if use_pool else []))
+        res = scipy.optimize.minimize(fun, u0, jac=True, method="L-BFGS-B", bounds=bounds,
+                                      options={"maxiter": 500, "ftol": 1e-10})
+        if best is None or res.fun < best.fun:
+            best = res
+    res = best
+    params = params_from_sites(_sites(jnp.asarray(res.x), use_speed, use_pool))
+    return MotionFit(params, -float(res.fun), bool(res.success), len(windows.hist))
