@@ -109,3 +109,52 @@ def plot_training_tracks(scene, train_ids, goals, path: str | Path) -> Path:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     return path
+
+
+def map_vs_posterior(fit: InteractionFit, tree, ci_prob: float = 0.94) -> list[dict]:
+    """MAP point vs posterior median and central ``ci_prob`` interval of every hyperparameter.
+
+    Returns one dict per (goal, axis, parameter[, cell]) with keys ``goal``, ``axis``,
+    ``parameter`` (``sigma_f``, ``sigma_n``, ``mean``, ``lengthscale[c]``), ``map``, ``median``,
+    ``low``, ``high`` and ``map_inside`` (the MAP point lies in the interval). Units: px/step for
+    the sigmas and the mean, neighbour counts for lengthscales.
+    """
+    post = tree["posterior"]
+    tail = (1 - ci_prob) / 2
+    out = []
+    for name in ("sigma_f", "sigma_n", "mean", "lengthscale"):
+        da = post[name]
+        q = da.quantile([tail, 0.5, 1 - tail], dim=("chain", "draw"))
+        point = np.asarray(getattr(fit.hyper, name))
+        for g in range(fit.num_goals):
+            for a, axis in enumerate(AXES):
+                cells = range(da.sizes["cell"]) if "cell" in da.dims else [None]
+                for c in cells:
+                    sel = {"goal": g, "axis": axis} | ({} if c is None else {"cell": c})
+                    lo, med, hi = (float(v) for v in q.sel(sel).values)
+                    mp = float(point[g, a] if c is None else point[g, a, c])
+                    out.append({"goal": g, "axis": axis, "parameter": name if c is None else f"lengthscale[{c}]",
+                                "map": mp, "median": med, "low": lo, "high": hi,
+                                "map_inside": bool(lo <= mp <= hi)})
+    return out
+
+
+def map_vs_posterior_csv(rows: list[dict]) -> str:
+    head = "goal,axis,parameter,map,median,low,high,map_inside"
+    return "\n".join([head] + [f"{r['goal']},{r['axis']},{r['parameter']},{r['map']!r},{r['median']!r},"
+                               f"{r['low']!r},{r['high']!r},{int(r['map_inside'])}" for r in rows]) + "\n"
+
+
+def map_vs_posterior_markdown(rows: list[dict], ci_prob: float = 0.94) -> str:
+    """The scalar hyperparameters side by side, and a count of lengthscales whose MAP lies outside."""
+    lines = [f"| goal | axis | parameter | MAP | posterior median [{ci_prob:.0%} interval] |", "|---:|---|---|---:|---|"]
+    for r in rows:
+        if r["parameter"].startswith("lengthscale"):
+            continue
+        lines.append(f"| {r['goal']} | {r['axis']} | {r['parameter']} | {r['map']:.3g} | "
+                     f"{r['median']:.3g} [{r['low']:.3g}, {r['high']:.3g}]{'' if r['map_inside'] else ' (MAP outside)'} |")
+    ls = [r for r in rows if r["parameter"].startswith("lengthscale")]
+    outside = sum(not r["map_inside"] for r in ls)
+    lines += ["", f"Lengthscales: the MAP point lies outside the posterior's {ci_prob:.0%} interval for "
+                  f"{outside} of {len(ls)} (goal, axis, cell); all in `hyperparameters_map_vs_nuts.csv`."]
+    return "\n".join(lines)

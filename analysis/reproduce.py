@@ -1,7 +1,8 @@
 """``crowdgp reproduce``: fit, both evaluation protocols, every method, Table I side by side.
 
-Stages (each timed in ``run.json``): data -> fit -> goal inference -> evaluate -> table ->
-figures. Everything a number in ``table.csv`` needs is written beside it:
+Stages (each timed in ``run.json``): data -> fit [-> NUTS -> diagnostics] -> goal inference ->
+evaluate (one stage per method) -> table [-> sample metrics] -> figures. Finished stages are reused
+on a rerun while their inputs are unchanged (:mod:`crowdgp.analysis.stage_cache`; ``--no-resume``). Everything a number in ``table.csv`` needs is written beside it:
 ``predictions.csv.gz`` (every scored point, px and m), ``scenarios.csv``, ``model.nc``, ``run.json``
 (config, data SHA-256, code version, package versions, stage times, peak memory).
 """
@@ -16,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdgp.atomic import write_text
+from crowdgp.atomic import atomic_path, write_text
 from crowdgp.config import Config
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene
@@ -25,11 +26,17 @@ DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_fo
 
 
 class Stages:
-    """Prints a line per stage and records its wall time."""
+    """Prints a line per stage and records its wall time (and notes such as "reused")."""
 
     def __init__(self, quiet: bool = False):
         self.times: dict[str, float] = {}
+        self.notes: dict[str, str] = {}
         self.quiet = quiet
+
+    def note(self, name: str, text: str) -> None:
+        self.notes[name] = text
+        if not self.quiet:
+            print(f"[-] {name}: {text}", flush=True)
 
     def run(self, name: str, fn, *args, **kwargs):
         if not self.quiet:
@@ -42,10 +49,14 @@ class Stages:
         return out
 
 
-def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence[str]):
+def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence[str], *, posterior=None):
+    """Predictors of ``methods`` (registry names). ``ours*`` get the MAP ``fit``; ``ours_nuts``
+    also the NUTS ``posterior`` (a ``DataTree``; required for it)."""
     import crowdgp.inference.baseline_predictors  # noqa: F401  (registers the baselines)
     import crowdgp.inference.igp_predictor  # noqa: F401
+    import crowdgp.inference.nuts_fit  # noqa: F401
     import crowdgp.inference.ours_predictor  # noqa: F401
+    import crowdgp.inference.residual_predictor  # noqa: F401
     from crowdgp.inference.predictors import REGISTRY
 
     out = []
@@ -53,7 +64,14 @@ def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence
         if name not in REGISTRY:
             raise ValueError(f"unknown method {name!r}; known: {sorted(REGISTRY)}")
         factory = REGISTRY[name]
-        out.append(factory(scene, split, config, fit=fit) if name.startswith("ours") else factory(scene, split, config))
+        if name == "ours_nuts":
+            if posterior is None:
+                raise ValueError("method 'ours_nuts' needs a NUTS posterior (reproduce --inference nuts)")
+            out.append(factory(scene, split, config, posterior=posterior))
+        elif name.startswith("ours"):
+            out.append(factory(scene, split, config, fit=fit))
+        else:
+            out.append(factory(scene, split, config))
     return out
 
 
@@ -95,57 +113,210 @@ def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
     return paths
 
 
-def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Sequence[str] = DEFAULT_METHODS,
-              protocols: Sequence[str] = ("paper", "full"), progress: bool = True) -> dict:
-    """Run the whole study; returns the ``run.json`` content."""
-    from crowdgp.analysis.evaluate import evaluate, write_predictions
-    from crowdgp.analysis.findings import findings
-    from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales
-    from crowdgp.analysis.scenarios import select_scenarios, write_scenarios
-    from crowdgp.analysis.table import compute_table, rollout_notes, write_table_csv, write_table_md
-    from crowdgp.inference.training import train
-    from crowdgp.modelfile import save_model
+SAMPLED_METHODS = ("ours", "ours_nuts")
 
+
+def _fit_stage(scene, config, out: Path, cache, stages):
+    """MAP fit -> ``model.nc``, ``hyperparameters.txt``, ``lengthscales.png`` (reused if cached)."""
+    from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales
+    from crowdgp.inference.training import train
+    from crowdgp.modelfile import load_model, save_model
+
+    key = cache.key("fit")
+    if cache.lookup("fit", key) is not None:
+        stages.note("fit", "reused (inputs unchanged)")
+        return load_model(out / "model.nc").fit
+    fit = stages.run("fit", train, scene, config).fit
+    save_model(out / "model.nc", fit, config, scene.data_hash, scene.destinations_px)
+    write_text(out / "hyperparameters.txt", hyperparameter_table(fit, scene.destinations_px) + "\n")
+    plot_lengthscales(fit, out / "lengthscales.png", scene.destinations_px)
+    cache.store("fit", key, [out / "model.nc", out / "hyperparameters.txt", out / "lengthscales.png"])
+    return fit
+
+
+def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progress: bool) -> tuple:
+    """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
+    diagnostics report, the prior predictive check and MAP vs posterior side by side."""
+    import shutil
+
+    from crowdgp.analysis.diagnostics import diagnostics_report
+    from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
+    from crowdgp.analysis.prior_check import run_prior_check
+    from crowdgp.analysis.stage_cache import sha256_path
+    from crowdgp.errors import ModelFileError
+    from crowdgp.inference.nuts_fit import run_nuts_fit
+    from crowdgp.posteriorfile import load_posterior, save_posterior
+
+    target = out / "posterior.nc"
+    if posterior is not None:
+        src = Path(posterior)
+        loaded = load_posterior(src)
+        if loaded.data_hash != scene.data_hash:
+            raise ModelFileError(f"{src}: sampled on data {loaded.data_hash[:12]}, this scene is {scene.data_hash[:12]}")
+        if src.resolve() != target.resolve():
+            with atomic_path(target) as tmp:
+                shutil.copyfile(src, tmp)
+        stages.note("nuts", f"posterior read from {src}")
+    else:
+        key = cache.key("nuts")
+        if cache.lookup("nuts", key) is not None:
+            stages.note("nuts", "reused (inputs unchanged)")
+        else:
+            nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress)
+            save_posterior(target, nf.posterior, config, scene.data_hash, scene.destinations_px)
+            cache.store("nuts", key, [target], {"wall_seconds": nf.wall_seconds,
+                                                "gp_seconds": np.asarray(nf.seconds).tolist()})
+    loaded = load_posterior(target)
+    report = stages.run("diagnostics", diagnostics_report, loaded.tree, out / "diagnostics")
+    run_prior_check(scene, config, out / "diagnostics" / "prior_check.png")
+    rows = map_vs_posterior(fit, loaded.tree)
+    write_text(out / "hyperparameters_map_vs_nuts.csv", map_vs_posterior_csv(rows))
+    write_text(out / "hyperparameters_map_vs_nuts.md", "# Hyperparameters: MAP vs NUTS posterior\n\n"
+               + map_vs_posterior_markdown(rows) + "\n")
+    info = {"posterior_sha256": sha256_path(target), "sampler": dict(loaded.tree.attrs.items()),
+            "diagnostic_warnings": report.warnings, "config_of_posterior": loaded.config.to_dict()}
+    info["sampler"] = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in info["sampler"].items()
+                       if k in ("num_chains", "num_warmup", "num_samples", "target_accept", "max_tree_depth",
+                                "chain_method", "inference", "code_version")}
+    return loaded.tree, info
+
+
+def _evaluate_stage(scene, config, out: Path, cache, stages, name, build, scenarios, protocols, progress, extra):
+    """Rows (and samples) of one method: ``.cache/predictions_<name>.csv.gz`` (+ ``samples_<name>.nc``)."""
+    from crowdgp.analysis.evaluate import evaluate, read_predictions, write_predictions
+    from crowdgp.analysis.samples import SampleCollector, write_samples
+
+    rows_path = out / ".cache" / f"predictions_{name}.csv.gz"
+    samples_path = out / ".cache" / f"samples_{name}.nc"
+    key = cache.key(f"evaluate_{name}", method=name, protocols=list(protocols), **extra)
+    payload = cache.lookup(f"evaluate_{name}", key)
+    if payload is not None:
+        stages.note(f"evaluate {name}", "reused (inputs unchanged)")
+        return read_predictions(rows_path), payload, samples_path if payload["sampled"] else None
+    predictor = build(name)
+    collector = SampleCollector(scene, config, [name]) if name in SAMPLED_METHODS else None
+    ev = stages.run(f"evaluate {name}", evaluate, scene, [predictor], config, protocols=protocols,
+                    scenarios=scenarios or None, progress=progress, sink=collector)
+    write_predictions(rows_path, ev.rows)
+    outputs = [rows_path]
+    if collector is not None:
+        write_samples(samples_path, collector.dataset(scene.data_hash))
+        outputs.append(samples_path)
+    payload = {"num_pairs": {f"{p}/{m}": n for (p, m), n in ev.num_pairs.items()},
+               "reused_rollout": bool(ev.reused_rollout[name]), "sampled": collector is not None}
+    cache.store(f"evaluate_{name}", key, outputs, payload)
+    return ev.rows, payload, samples_path if collector is not None else None
+
+
+def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Sequence[str] = DEFAULT_METHODS,
+              protocols: Sequence[str] = ("paper", "full"), progress: bool = True, inference: str = "map",
+              posterior: str | Path | None = None, resume: bool = True) -> dict:
+    """Run the whole study; returns the ``run.json`` content.
+
+    Args:
+        inference: ``"map"`` (the paper) or ``"nuts"``: also sample the hyperparameter posterior
+            (or read ``posterior``), write its diagnostics and evaluate ``ours_nuts`` beside ``ours``.
+        posterior: a posterior file from ``crowdgp fit --inference nuts`` to use instead of sampling.
+        resume: reuse finished stages whose inputs are unchanged (:mod:`crowdgp.analysis.stage_cache`).
+    """
+    from crowdgp.analysis.evaluate import concat_rows, write_predictions
+    from crowdgp.analysis.findings import findings
+    from crowdgp.analysis.samples import (
+        merge_samples, plot_reliability, read_samples, sample_metrics_markdown, sample_table_rows, score_samples,
+        write_samples,
+    )
+    from crowdgp.analysis.scenarios import select_scenarios, write_scenarios
+    from crowdgp.analysis.stage_cache import StageCache
+    from crowdgp.analysis.table import compute_table, rollout_notes, table_markdown, write_table_csv
+    from crowdgp.models.features import train_split
+
+    if inference not in ("map", "nuts"):
+        raise ValueError(f"inference must be 'map' or 'nuts', got {inference!r}")
+    if posterior is not None and inference != "nuts":
+        raise ValueError("a posterior file needs inference='nuts'")
+    methods = list(methods)
+    if inference == "nuts" and "ours_nuts" not in methods:
+        methods.append("ours_nuts")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(quiet=not progress)
     t_start = time.perf_counter()
+    cache = StageCache(out, {"config": config.to_json(), "data_sha256": scene.data_hash}, enabled=resume)
 
     scenarios = stages.run("scenarios", select_scenarios, scene, config) if "paper" in protocols else []
     if scenarios:
         write_scenarios(out / "scenarios.csv", scenarios, scene)
-    trained = stages.run("fit", train, scene, config)
-    save_model(out / "model.nc", trained.fit, config, scene.data_hash, scene.destinations_px)
-    write_text(out / "hyperparameters.txt", hyperparameter_table(trained.fit, scene.destinations_px) + "\n")
-    plot_lengthscales(trained.fit, out / "lengthscales.png", scene.destinations_px)
-    goal_acc = stages.run("goal inference", goal_inference_report, scene, config, trained.fit, out)
-    predictors = stages.run("build methods", build_predictors, scene, trained.split, config, trained.fit, methods)
-    ev = stages.run("evaluate", evaluate, scene, predictors, config, protocols=protocols,
-                    scenarios=scenarios or None, progress=progress)
-    stages.run("write predictions", write_predictions, out / "predictions.csv.gz", ev.rows)
-    table = stages.run("table", compute_table, ev.rows, config)
+    split = train_split(scene, config.num_train)
+    fit = _fit_stage(scene, config, out, cache, stages)
+    tree, nuts_info = (None, None)
+    if inference == "nuts":
+        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fit, posterior, progress)
+    goal_acc = stages.run("goal inference", goal_inference_report, scene, config, fit, out)
+
+    def build(name):
+        return build_predictors(scene, split, config, fit, [name], posterior=tree)[0]
+
+    parts, payloads, sample_files = [], {}, []
+    for name in methods:
+        extra = {"posterior": nuts_info["posterior_sha256"]} if name == "ours_nuts" else {}
+        rows, payload, samples_path = _evaluate_stage(scene, config, out, cache, stages, name, build, scenarios,
+                                                      protocols, progress, extra)
+        parts.append(rows)
+        payloads[name] = payload
+        if samples_path is not None:
+            sample_files.append(samples_path)
+    rows = concat_rows(parts)
+    stages.run("write predictions", write_predictions, out / "predictions.csv.gz", rows)
+    table = stages.run("table", compute_table, rows, config)
+    sample_md, sample_counts = "", {}
+    if sample_files:
+        samples = merge_samples([read_samples(f) for f in sample_files])
+        write_samples(out / "samples.nc", samples)
+        samples = read_samples(out / "samples.nc")  # score exactly what the file holds
+        scores = stages.run("sample metrics", score_samples, samples, config.horizons)
+        sample_rows = sample_table_rows(samples, config, scores)
+        plot_reliability(samples, scores, [h for h in config.horizons if h in (1, 5, config.max_horizon)],
+                         out / "reliability.png")
+        sample_md = sample_metrics_markdown(sample_rows)
+        proto, meth = samples["protocol"].values.astype(str), samples["method"].values.astype(str)
+        sample_counts = {f"{p}/{m}": int(((proto == p) & (meth == m)).sum()) for p, m in sorted(set(zip(proto, meth)))}
+        table = table + sample_rows
     write_table_csv(out / "table.csv", table)
-    notes = rollout_notes(ev.reused_rollout)
-    words = findings(table)
-    write_table_md(out / "table.md", table, notes)
+    reused = {m: p["reused_rollout"] for m, p in payloads.items()}
+    notes = rollout_notes(reused)
+    point_rows = [r for r in table if r.metric in ("ade", "fde", "collision_rate")]
+    words = findings(point_rows)
+    md = table_markdown(point_rows, notes)
+    if sample_md:
+        md += "\n" + sample_md
+    write_text(out / "table.md", md)
     write_text(out / "findings.md", "# What the data shows\n\n" + "".join(f"- {w}\n" for w in words))
-    figures = stages.run("figures", example_figures, scene, config, trained.fit, scenarios, out)
+    figures = stages.run("figures", example_figures, scene, config, fit, scenarios, out)
 
     run = stamp(config, scene.data_hash)
     run.update(
         scene=str(scene.source),
-        methods=list(methods),
+        methods=methods,
         protocols=list(protocols),
+        inference=inference,
+        seeds={"map_seed": config.map_seed, "predict_seed": config.predict_seed, "nuts_seed": config.nuts_seed,
+               "bootstrap_seed": config.bootstrap_seed},
         stage_seconds={k: round(v, 3) for k, v in stages.times.items()},
+        stage_notes=stages.notes,
+        reused_stages=cache.reused,
         total_seconds=round(time.perf_counter() - t_start, 3),
         peak_memory_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        scored_pairs={f"{p}/{m}": n for (p, m), n in ev.num_pairs.items()},
+        scored_pairs={k: n for p in payloads.values() for k, n in p["num_pairs"].items()},
+        sample_predictions=sample_counts,
+        sample_frame_stride=config.sample_frame_stride,
         rollout=notes,
         goal_inference_accuracy=goal_acc,
         figures=figures,
-        train_peds_per_goal=trained.fit.num_peds.tolist(),
-        train_pairs_per_goal=trained.fit.num_pairs.tolist(),
+        train_peds_per_goal=np.asarray(fit.num_peds).tolist(),
+        train_pairs_per_goal=np.asarray(fit.num_pairs).tolist(),
     )
+    if nuts_info is not None:
+        run["nuts"] = nuts_info
     write_text(out / "run.json", json.dumps(run, indent=2, sort_keys=True) + "\n")
     if progress:
         print("\n".join(words))

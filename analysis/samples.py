@@ -294,3 +294,49 @@ def plot_reliability(ds: xr.Dataset, scores: SampleScores, horizons, path: str |
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return path
+
+
+def merge_samples(parts: list[xr.Dataset]) -> xr.Dataset:
+    """One ``samples.nc`` Dataset from several (e.g. one per method), records in the given order."""
+    if not parts:
+        raise ValueError("nothing to merge")
+    pred_vars = [v for v in parts[0].data_vars if "prediction" in parts[0][v].dims]
+    goal_vars = [v for v in parts[0].data_vars if "goal_record" in parts[0][v].dims]
+    preds = xr.concat([p[pred_vars] for p in parts], dim="prediction")
+    goals = xr.concat([p[goal_vars] for p in parts], dim="goal_record")
+    merged = xr.merge([preds, goals], combine_attrs="override")
+    merged.attrs = dict(parts[0].attrs)
+    return merged
+
+
+def sample_metrics_markdown(rows: list) -> str:
+    """The MAP vs full-Bayes section of ``table.md``: a table per protocol, metric x horizon."""
+    lines = ["## Predictive distributions (MAP `ours` vs full Bayes `ours_nuts` where run)", "",
+             "Scores of the S Monte Carlo samples (metres; `samples.nc` holds every sample scored): KDE NLL "
+             "of the truth in nats (log-density clipped at -20, mean over steps <= H), best-of-20 ADE/FDE, "
+             "coverage of the 50% / 90% highest-density regions at step H (nominal 0.50 / 0.90), energy score "
+             "of the trajectory (lower is better), goal-inference accuracy (argmax posterior = true goal, "
+             "agents whose goal is unknown to the method). `full`: every "
+             "`sample_frame_stride`-th frame only.", ""]
+    index = {(r.protocol, r.method, r.metric, r.horizon): r for r in rows}
+    for protocol in ("paper", "full"):
+        sub = [r for r in rows if r.protocol == protocol]
+        if not sub:
+            continue
+        methods = sorted({r.method for r in sub})
+        horizons = sorted({r.horizon for r in sub if r.horizon > 0})
+        lines += [f"### Protocol `{protocol}`", "", "| metric | H | " + " | ".join(methods) + " |",
+                  "|---|---|" + "---|" * len(methods)]
+        for metric in SAMPLE_METRICS:
+            for h in horizons:
+                cells = []
+                for m in methods:
+                    r = index.get((protocol, m, metric, h))
+                    cells.append("–" if r is None else f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]")
+                lines.append(f"| {metric} | {h} | " + " | ".join(cells) + " |")
+        cells = []
+        for m in methods:
+            r = index.get((protocol, m, "goal_accuracy", 0))
+            cells.append("–" if r is None else f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]")
+        lines += [f"| goal_accuracy | t0 | " + " | ".join(cells) + " |", ""]
+    return "\n".join(lines)

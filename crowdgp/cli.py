@@ -98,7 +98,13 @@ def cmd_fit(args) -> int:
         config = config.replace(mean_function=args.mean_function)
     if args.prior:
         config = config.replace(prior=args.prior)
+    for flag, key in (("chains", "nuts_chains"), ("warmup", "nuts_warmup"), ("draws", "nuts_draws"),
+                      ("target_accept", "nuts_target_accept"), ("seed", "nuts_seed")):
+        if getattr(args, flag, None) is not None:
+            config = config.replace(**{key: getattr(args, flag)})
     scene = _scene(args, config)
+    if args.inference == "nuts":
+        return _fit_nuts(args, scene, config)
     print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior) on the first "
           f"{config.num_train} pedestrians of {scene.source} ...", flush=True)
     t0 = time.perf_counter()
@@ -113,6 +119,30 @@ def cmd_fit(args) -> int:
     goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps)
     tracks = plot_training_tracks(scene, trained.split.train_ids, goals, reports / "training_tracks.png")
     print(f"figures: {fig}, {tracks}")
+    return 0
+
+
+def _fit_nuts(args, scene, config) -> int:
+    """``crowdgp fit --inference nuts``: posterior file, diagnostics report, prior predictive check."""
+    from crowdgp.analysis.diagnostics import diagnostics_report
+    from crowdgp.analysis.prior_check import run_prior_check
+    from crowdgp.inference.nuts_fit import run_nuts_fit
+    from crowdgp.posteriorfile import save_posterior
+
+    print(f"NUTS for {2 * scene.num_goals} GPs ({config.mean_function} mean, weak priors): {config.nuts_chains} "
+          f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "
+          f"target acceptance {config.nuts_target_accept}", flush=True)
+    nf = run_nuts_fit(scene, config, progress=not args.no_progress)
+    out = Path(args.out if args.out != "model.nc" else "posterior.nc")
+    save_posterior(out, nf.posterior, config, scene.data_hash, scene.destinations_px)
+    print(f"sampling time: {nf.wall_seconds:.1f} s (compilation included); posterior written to {out}")
+    report = diagnostics_report(nf.posterior, Path(args.reports) / "diagnostics")
+    prior, _ = run_prior_check(scene, config, Path(args.reports) / "diagnostics" / "prior_check.png")
+    for w in report.warnings:
+        print(f"WARNING: {w}")
+    if not report.warnings:
+        print("diagnostics: every R-hat <= 1.01, every ESS >= 400, no divergences")
+    print(f"diagnostics report: {report.markdown}; prior predictive check: {prior}")
     return 0
 
 
@@ -141,6 +171,15 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--mean-function", choices=("zero", "constant"))
     fit.add_argument("--prior", choices=("flat", "weak"), help="flat = type-II ML (the paper); weak = MAP")
     fit.add_argument("--reports", metavar="DIR", default=str(REPORTS), help="folder for the figures")
+    fit.add_argument("--inference", choices=("map", "nuts"), default="map",
+                     help="map: point estimate (the paper); nuts: full posteriors (writes posterior.nc "
+                          "and <reports>/diagnostics/)")
+    fit.add_argument("--chains", type=int, help="NUTS chains per GP (config nuts_chains, 4)")
+    fit.add_argument("--warmup", type=int, help="NUTS warmup iterations per chain (config nuts_warmup, 1000)")
+    fit.add_argument("--draws", type=int, help="NUTS kept draws per chain (config nuts_draws, 1000)")
+    fit.add_argument("--target-accept", type=float, help="NUTS target acceptance (config nuts_target_accept, 0.8)")
+    fit.add_argument("--seed", type=int, help="NUTS seed (config nuts_seed, 0)")
+    fit.add_argument("--no-progress", action="store_true", help="no NUTS progress bar")
     fit.set_defaults(func=cmd_fit)
 
     for name, fn_name, help_text in _LATER:
@@ -180,6 +219,12 @@ def _reproduce_args(p):
     p.add_argument("--methods", nargs="+", help="methods to evaluate (default: all)")
     p.add_argument("--protocols", nargs="+", choices=("paper", "full"), default=["paper", "full"])
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--inference", choices=("map", "nuts"), default="map",
+                   help="nuts: also sample the hyperparameter posterior and evaluate ours_nuts beside ours")
+    p.add_argument("--posterior", metavar="FILE", help="posterior file from `crowdgp fit --inference nuts` "
+                                                      "(with --inference nuts: use it instead of sampling)")
+    p.add_argument("--no-resume", action="store_true", help="recompute every stage (default: reuse finished "
+                                                           "stages whose config, data and code are unchanged)")
 
 
 def _benchmark_args(p):

@@ -68,7 +68,8 @@ def cmd_reproduce(args) -> int:
     config = _load_config(args)
     scene = _scene(args, config)
     run = reproduce(scene, config, args.out, methods=args.methods or DEFAULT_METHODS,
-                    protocols=args.protocols, progress=not args.no_progress)
+                    protocols=args.protocols, progress=not args.no_progress, inference=args.inference,
+                    posterior=args.posterior, resume=not args.no_resume)
     print(f"done in {run['total_seconds']:.1f} s; table: {Path(args.out) / 'table.md'}")
     return 0
 

@@ -286,17 +286,25 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall)
 
 
-def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int = 4, num_warmup: int = 1000,
-                 num_samples: int = 1000, target_accept: float = 0.8, seed: int = 0,
+def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None, num_warmup: int | None = None,
+                 num_samples: int | None = None, target_accept: float | None = None, seed: int | None = None,
                  chain_method: str = "sequential", progress: bool = True, trim: bool = True) -> NutsFit:
-    """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`."""
+    """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`.
+
+    Sampler settings default to the config's ``nuts_*`` fields (4 chains x (1000 + 1000), target
+    acceptance 0.8, seed 0); an explicit argument overrides its field.
+    """
     from crowdgp.models.features import pairs_by_goal, train_split
 
+    pick = lambda value, default: default if value is None else value  # noqa: E731
     split = train_split(scene, config.num_train)
     goal_data = pairs_by_goal(scene, config, split.train_ids)
-    return fit_nuts(goal_data, config, key=jax.random.key(seed), num_chains=num_chains,
-                    num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
-                    chain_method=chain_method, progress=progress, trim=trim)
+    return fit_nuts(goal_data, config, key=jax.random.key(pick(seed, config.nuts_seed)),
+                    num_chains=pick(num_chains, config.nuts_chains), num_warmup=pick(num_warmup, config.nuts_warmup),
+                    num_samples=pick(num_samples, config.nuts_draws),
+                    target_accept=pick(target_accept, config.nuts_target_accept),
+                    max_tree_depth=config.nuts_max_tree_depth, chain_method=chain_method, progress=progress,
+                    trim=trim)
 
 
 @register("ours_nuts")
@@ -332,5 +340,5 @@ def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: st
             posterior = loaded.tree
         tree, point = posterior, median_fit(posterior, jitter=config.jitter)
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
-    draws = hyper_draws(tree, num_draws or min(config.num_samples, total))
+    draws = hyper_draws(tree, min(num_draws or config.nuts_predict_draws or config.num_samples, total))
     return OursPredictor(point, config, grid_mode="mean", name="ours_nuts", hyper_draws=draws)
