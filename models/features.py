@@ -8,10 +8,12 @@ time ``t`` only the pairs with ``s <= t-1`` exist and they use positions up to `
 The true goal of a training pedestrian (used only for training) is the destination best aligned
 with its final heading: the smallest angle between the displacement of its last
 ``goal_heading_steps`` steps and the direction from its last position to the destination,
-measured in pixels. (Measured on ETH with this code: all four destinations get training data,
-22/12/5/11 pedestrians among the first 50, 1109 pairs, 191 distinct grids; the issue that asked
-for the rule quoted 20/12/5/13 and 1003 pairs, which we could not reproduce with any heading
-variant tried. "Nearest destination to the last position" gives goal 0 none.)
+measured in pixels; a pedestrian standing still over those steps gets its latest heading
+(:func:`heading_goal`). (Measured on ETH with this code: all four destinations get training data,
+20/13/5/12 pedestrians among the first 50, 1109 pairs, 191 distinct grids; the issue that asked
+for the rule quoted 20/12/5/13 and 1003 pairs. Without the standing-still rule argmax of zero
+cosines gave goal 0 to two standing pedestrians: 22/12/5/11. "Nearest destination to the last
+position" gives goal 0 none.)
 """
 
 from __future__ import annotations
@@ -128,12 +130,21 @@ def heading_goal(
 
     Returns:
         index of the destination with the smallest angle between ``z_T - z_{T-k}``
-        (``k = min(heading_steps, T-1)``) and ``destination - z_T``.
+        (``k = min(heading_steps, T-1)``) and ``destination - z_T``. A pedestrian who stands
+        still over those ``k`` steps has no heading there: ``k`` grows until ``z_T - z_{T-k}``
+        is not zero (the latest heading it had); a track that never moves gives ``-1`` (no goal).
+        (Before this rule, ``argmax`` of all-zero cosines picked goal 0 for 12 of ETH's 360
+        pedestrians, 2 of them in training.)
     """
     if len(positions) < 2:
         raise ValueError("a heading needs at least two positions")
     k = min(heading_steps, len(positions) - 1)
     heading = positions[-1] - positions[-1 - k]
+    while not np.any(heading) and k < len(positions) - 1:
+        k += 1
+        heading = positions[-1] - positions[-1 - k]
+    if not np.any(heading):
+        return -1
     to_goal = destinations - positions[-1]
     cos = (to_goal @ heading) / (
         np.linalg.norm(to_goal, axis=1) * np.linalg.norm(heading) + 1e-12
@@ -144,7 +155,7 @@ def heading_goal(
 def true_goals(scene: Scene, ped_ids: NDArray[np.int64], heading_steps: int) -> NDArray[np.int64]:
     """True goal of each pedestrian from its whole track (training and evaluation only).
 
-    Pedestrians with a single observation get -1 (no heading).
+    Pedestrians with a single observation, or who never move, get -1 (no heading).
     """
     out = np.full(len(ped_ids), -1, dtype=np.int64)
     for k, pid in enumerate(ped_ids):

@@ -383,16 +383,16 @@ def eth_split(eth_scene):
 
 
 def test_eth_true_goal_counts(eth_scene, eth_split):
-    # Measured with this code: [22, 12, 5, 11]. The issue text expected 20/12/5/13 (also written
-    # in models/features.py's docstring); the heading rule as implemented gives 22 and 11.
+    # Measured with this code: [20, 13, 5, 12]. The issue text expected 20/12/5/13. Before the
+    # standing-still rule of heading_goal, argmax of all-zero cosines gave [22, 12, 5, 11].
     np.testing.assert_array_equal(eth_split.train_ids, eth_scene.ped_ids[:50])
     goals = true_goals(eth_scene, eth_split.train_ids, CONFIG.goal_heading_steps)
-    np.testing.assert_array_equal(np.bincount(goals, minlength=4), [22, 12, 5, 11])
+    np.testing.assert_array_equal(np.bincount(goals, minlength=4), [20, 13, 5, 12])
 
 
 def test_eth_training_pairs_and_distinct_grids(eth_scene, eth_split):
     data = pairs_by_goal(eth_scene, CONFIG, eth_split.train_ids)
-    np.testing.assert_array_equal(data.num_peds, [22, 12, 5, 11])
+    np.testing.assert_array_equal(data.num_peds, [20, 13, 5, 12])
     grids = np.concatenate([p.grids for p in data.pairs])
     assert len(grids) == 1109
     assert len(np.unique(grids, axis=0)) == 191
