@@ -436,3 +436,16 @@ def rollout_notes(reused_rollout: dict[str, bool]) -> dict[str, str]:
         )
         for m, r in reused_rollout.items()
     }
+
+
+def table_from_outputs(folder: str | Path, config: Config) -> list[TableRow]:
+    """``table.csv`` of a reproduction folder recomputed from its exported files only:
+    ``predictions.csv.gz`` (ADE, FDE, collision rate) and, where present, ``samples.nc`` (the
+    sample-based rows, :func:`crowdgp.analysis.samples.sample_table_rows`), in that order."""
+    from crowdgp.analysis.samples import read_samples, sample_table_rows
+
+    folder = Path(folder)
+    table = table_from_file(folder / "predictions.csv.gz", config)
+    if (folder / "samples.nc").is_file():
+        table = table + sample_table_rows(read_samples(folder / "samples.nc"), config)
+    return table

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import xarray as xr
-from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file
+from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file, table_from_outputs
 from crowdgp.inference import training
 
 from crowdgp.cli import main
@@ -237,7 +237,8 @@ def reproduced(fitted, eth_dir, work):
 
 def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
     out_dir, out = reproduced
-    for name in ("table.csv", "table.md", "predictions.csv.gz", "scenarios.csv", "run.json", "model.nc"):
+    for name in ("table.csv", "table.md", "predictions.csv.gz", "scenarios.csv", "run.json", "model.nc",
+                 "samples.nc", "reliability.png"):
         assert (out_dir / name).is_file(), name
     header = (out_dir / "table.csv").read_text().splitlines()[0]
     assert header.split(",") == ["protocol", "method", "metric", "horizon", "units", "value", "ci_low",
@@ -255,7 +256,13 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
         assert key in run, key
     assert run["data_sha256"] == eth_scene.data_hash
     assert Config.from_dict(run["config"]) == TINY_CONFIG
-    assert {"fit", "evaluate", "table"} <= set(run["stage_seconds"])
+    assert {"fit", "evaluate ours", "evaluate constant_velocity", "table", "sample metrics"} <= set(run["stage_seconds"])
+    for key in ("seeds", "packages", "reused_stages", "sample_predictions"):
+        assert key in run, key
+    # the sample-based rows of issue 5 for the sampling method only
+    sample_metrics = {"nll", "min_ade_20", "min_fde_20", "coverage_50", "coverage_90", "energy", "goal_accuracy"}
+    assert {r.metric for r in table if r.method == "ours"} >= sample_metrics
+    assert not {r.metric for r in table if r.method == "constant_velocity"} & sample_metrics
     assert "ours" in (out_dir / "table.md").read_text()
     # two real fits in this module: the --quick constant-mean model (shared) and the zero-mean one
     assert [c.mean_function for c in fit_calls] == ["constant", "zero"]
@@ -265,5 +272,54 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
 def test_reproduced_table_recomputes_from_predictions(reproduced):
     out_dir, _ = reproduced
     config = Config.from_dict(json.loads((out_dir / "run.json").read_text())["config"])
-    recomputed = table_from_file(out_dir / "predictions.csv.gz", config)
+    recomputed = table_from_outputs(out_dir, config)
     assert table_csv(recomputed) == (out_dir / "table.csv").read_text()
+    point_rows = [r for r in recomputed if r.metric in ("ade", "fde", "collision_rate")]
+    assert table_csv(table_from_file(out_dir / "predictions.csv.gz", config)) == table_csv(point_rows)
+
+
+# --- faults mid-run, resume, byte-identical reruns (issue 7) -------------------------------------
+
+
+def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduced, eth_dir, work):
+    """Kill a ``reproduce`` subprocess once its fit is done; the files on disk are whole; re-running
+    reuses the fit, completes, and gives byte-identical ``table.csv``, ``predictions.csv.gz`` and
+    ``samples.nc`` to the uninterrupted run (same command, same seed)."""
+    import os
+    import signal
+    import time
+
+    first_dir, _ = reproduced
+    out_dir = work / "tmp" / "killed"
+    argv = ["reproduce", *TINY, "--data", eth_dir, "--out", out_dir, "--methods", "ours", "constant_velocity",
+            "--no-progress"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "crowdgp.cli", *map(str, argv)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    manifest = out_dir / ".stages" / "fit.json"
+    deadline = time.monotonic() + 600
+    while not manifest.is_file() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, f"reproduce ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    proc.stderr.close()
+    # whole files only: the model loads, nothing after the fit exists, no half-written table
+    load_model(out_dir / "model.nc")
+    assert not (out_dir / "table.csv").exists() and not (out_dir / "run.json").exists()
+
+    rc, _, err = run_cli(argv)
+    assert rc == 0, err
+    run = json.loads((out_dir / "run.json").read_text())
+    assert "fit" in run["reused_stages"] and "fit" not in run["stage_seconds"]
+    for name in ("table.csv", "predictions.csv.gz", "samples.nc", "scenarios.csv"):
+        assert (out_dir / name).read_bytes() == (first_dir / name).read_bytes(), name
+    assert not list(out_dir.glob(".*.tmp*"))
+
+    # unchanged inputs: every stage is reused and the outputs stay byte-identical
+    rc, _, err = run_cli(argv)
+    assert rc == 0, err
+    run = json.loads((out_dir / "run.json").read_text())
+    assert set(run["reused_stages"]) == {"fit", "evaluate_ours", "evaluate_constant_velocity"}
+    for name in ("table.csv", "predictions.csv.gz", "samples.nc"):
+        assert (out_dir / name).read_bytes() == (first_dir / name).read_bytes(), name
