@@ -18,9 +18,45 @@ Final test (:func:`final_test`): :func:`crowdgp.analysis.evaluate.evaluate` with
 ``constant_velocity`` on both protocols, once; the crowdgp predictor is wrapped to keep its
 samples for the coverage.
 
-Measured (ETH, 2 folds of 25 training pedestrians, every 3rd fold frame, S = 32, 300 bootstrap
-resamples; pooled ADE px, (variant - constant velocity) with its paired 95% interval; cov50/cov90
-the Gaussian-HDR coverage at step H; ``python -m crowdgp.analysis.ablation`` reproduces it):
+Second attempt (this version; ``reports/beyond/`` holds the tables and CSVs). ``crowdgp`` is now
+the damped-velocity motion prior of :mod:`crowdgp.models.residual_motion` (a Kalman filter over
+the last L = 8 observed positions in the heading frame, preferred velocity + decaying deviation,
+speed-scaled and partially pooled per-agent variances, MAP of the composite marginal predictive
+likelihood), with the heading-frame GP of the first attempt as an optional correction of the
+velocity (``gp_gain``). Measured on the same folds (2 folds, every 3rd frame, S = 32, 300
+bootstrap resamples; pooled px, (variant - constant velocity) [paired 95%]):
+
+=====================================  ====================  ====================  ====================
+variant                                H=2 ADE / FDE         H=5 ADE / FDE         H=20 ADE / FDE
+=====================================  ====================  ====================  ====================
+constant velocity (reference)          3.73 / 4.80           6.56 / 10.56          15.92 / 31.58
+smoothed CV, K=3 (no model)            -0.62 / -0.82         -0.86 / -1.16         -0.92 [-1.71,-0.06] /
+                                                                                   -0.98 [-2.57,+0.75]
+motion prior, no speed/pool, L=8       -0.59 / -0.85         -0.89 / -1.27         -1.14 [-1.95,-0.24] /
+(phi/q/r only; first prototype)                                                    -1.34 [-2.94,+0.50]
+motion prior + speed scaling           -0.60 / -0.82         -0.93 / -1.36         -1.34 [-2.21,-0.42] /
+                                                                                   -1.74 [-3.43,+0.05]
+**default**: + per-agent pooling       -0.63 /               -0.98 /               -1.41 [-2.18,-0.58] /
+(FDE: interval only was logged)        [-1.18,-0.56]         [-2.07,-0.80]         [-3.45,-0.12]
+=====================================  ====================  ====================  ====================
+
+The default is the only variant whose every ADE and FDE interval at H >= 2 lies below zero (all
+intervals at H = 2, 5, 10 of every motion variant do); its coverage (50 / 90) at H = 1, 2, 5, 10,
+20 is 0.71/0.91, 0.60/0.87, 0.58/0.86, 0.54/0.87, 0.53/0.87 (pooling brought the 50% region from
+0.62/0.62/0.58/0.57 at H = 2..20 to 0.60/0.58/0.54/0.53 — confounded with the second fit start,
+which changed fold 0's fit at the same time); its predicted-collision rate at H = 20 is 0.023 against constant velocity's 0.040
+(H = 5: 0.000 vs 0.028). The GP correction row (``gp_gain = 0.5``) and the variant table are in
+``reports/beyond/fold_ablation.md`` (``python -m crowdgp.analysis.ablation SCENE``). The
+prototype rows without pooling were fitted from one L-BFGS-B start (a second likelihood mode,
+white velocity jitter without observation noise, was found in fold 0); the default uses the best
+of :data:`crowdgp.inference.residual_motion_fit.STARTS`.
+
+What did not reach the target: the 50% region is too wide at short horizons (0.71 at H = 1, 0.60
+at H = 2, 0.58 at H = 5 for nominal 0.50; the 90% region is within 5 points at every H).
+
+First attempt (kept as ``ResidualOptions(motion=False)``), measured last session on the same folds
+(ADE px, (variant - constant velocity) with its paired 95% interval; cov50/cov90 the Gaussian-HDR
+coverage at step H):
 
 ===============================  =====================  =====================  =====================
 variant                          H=2                    H=5                    H=20
@@ -33,19 +69,15 @@ crowdgp default                  3.41 -0.31 [-.56,-.05] 6.10 -0.45 [-.96,+.05]  
 - goal input                     3.45 [-.59,+.03]       6.14 [-1.07,+.16]      15.43 [-2.80,+1.80]
 ===============================  =====================  =====================  =====================
 
-Choices made from it: the residual target around the mean of the last K = 3 steps (the window
-alone beats constant velocity at every H, and K = 3 beat K = 1, 2, 4, 6 as a plain smoothed
-velocity on all training pedestrians: H=20 ADE 16.48 / 15.08 / 14.92 / 15.18 / 15.68); the grid
-kept (without it H >= 10 degrades by 1-3.4 px); the goal input kept (H <= 10 better with it).
-Not measured for lack of time: the mean-grid, velocity-target, image-axes and K=1 variants of the
-GP (in :data:`DEFAULT_VARIANTS`, run them with ``run_ablation``). Every GP variant is worse than
-the plain smoothed velocity on the folds: the GP adds more variance than the neighbours explain.
-
-The one test run (defaults, S = 32, full_frame_stride = 1; ADE px crowdgp / CV, paired 95%):
+The first attempt's one test run (S = 32, full_frame_stride = 1; ADE px crowdgp / CV, paired 95%):
 ``paper`` H=2 3.53/4.00 [-0.67,-0.11], H=20 16.16/19.59 [-4.97,-0.78] (below CV at every H; the
 ADE interval at H=10 and FDE at H=5, 10 reach above 0); ``full`` H=2 4.01/3.91 [-0.00,+0.20],
 H=20 23.54/19.55 [+2.78,+5.18] (worse than CV from H=5). Coverage (50/90) at H=20: 0.32/0.65
 (paper), 0.30/0.63 (full): too narrow at long horizons. Collision rate at H=20: 0.071 vs 0.056.
+
+The test part has therefore been seen once before this version was chosen: the second test run
+(``final_test`` with this version's defaults, ``reports/beyond/final_test.md``) is a second look
+at it, not an untouched hold-out; the choices above were made on the training folds only.
 """
 
 from __future__ import annotations
@@ -58,14 +90,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from crowdgp.analysis.evaluate import PROTOCOLS, evaluate, future_px, prediction_key
-from crowdgp.analysis.metrics import paired_bootstrap_ci
+from crowdgp.analysis.metrics import collision_flags, paired_bootstrap_ci
+from crowdgp.geometry import pixel_to_world
 from crowdgp.analysis.table import compute_table, per_prediction
 from crowdgp.config import Config
 from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.predictors import Prediction
 from crowdgp.inference.residual_fit import fit_on
-from crowdgp.inference.residual_predictor import ResidualPredictor, build
+from crowdgp.inference.residual_predictor import ResidualPredictor, build, fit_motion_on
 from crowdgp.models.features import train_split
 from crowdgp.models.residual_model import ResidualOptions
 from crowdgp.scene import Scene
@@ -74,6 +107,9 @@ LEVELS = (0.5, 0.9)
 #: ResidualOptions fields that change the fit (the others only change the rollout)
 FIT_FIELDS = ("velocity_window", "target", "heading_frame", "use_grid", "use_goal", "use_speed",
               "num_inducing", "jitter")
+#: ResidualOptions fields that change the motion prior's fit
+MOTION_FIELDS = ("velocity_window", "heading_frame", "history_steps", "motion_speed", "motion_pool",
+                 "motion_speed_noise")
 
 
 class Fold(NamedTuple):
@@ -109,7 +145,10 @@ def gaussian_hdr_inside(samples: NDArray, truth: NDArray, levels=LEVELS) -> NDAr
 
 class FoldScores(NamedTuple):
     """Per (pedestrian, t0, H): ``ped``, ``t0``, ``horizon``, ``ade``/``fde`` px of the method and
-    of constant velocity (``cv_ade``/``cv_fde``), ``inside (n, L)`` HDR flags at the last step."""
+    of constant velocity (``cv_ade``/``cv_fde``), ``inside (n, L)`` HDR flags at the last step,
+    ``collide``/``cv_collide``: the predicted path meets another held-out agent's predicted path
+    of the same ``t0`` within ``config.collision_radius_m`` in its first ``H`` scored steps
+    (:func:`crowdgp.analysis.metrics.collision_flags`, metres, as ``table.csv``'s rate)."""
 
     ped: NDArray
     t0: NDArray
@@ -119,6 +158,8 @@ class FoldScores(NamedTuple):
     cv_ade: NDArray
     cv_fde: NDArray
     inside: NDArray
+    collide: NDArray
+    cv_collide: NDArray
 
 
 def score_fold(scene: Scene, fold: Fold, predictor, config: Config) -> FoldScores:
@@ -134,12 +175,12 @@ def score_fold(scene: Scene, fold: Fold, predictor, config: Config) -> FoldScore
         key = prediction_key(config.predict_seed, predictor.name, "full", -1, -1, t0)
         pred = predictor.predict(crowd, hmax, key)
         base = cv.predict(crowd, hmax).mean_px
-        for i, aid in enumerate(crowd.agent_ids):
-            if int(aid) not in held:
-                continue
-            truth = future_px(scene, scene.ped_index(int(aid)), fi, hmax)
-            if len(truth) == 0:
-                continue
+        scored = [(i, future_px(scene, scene.ped_index(int(aid)), fi, hmax))
+                  for i, aid in enumerate(crowd.agent_ids) if int(aid) in held]
+        scored = [(i, tr) for i, tr in scored if len(tr)]
+        coll = _fold_collisions(scene, pred.mean_px, base, scored, config)
+        for j, (i, truth) in enumerate(scored):
+            aid = crowd.agent_ids[i]
             e = np.linalg.norm(pred.mean_px[: len(truth), i] - truth, axis=1)
             eb = np.linalg.norm(base[: len(truth), i] - truth, axis=1)
             flags = (gaussian_hdr_inside(pred.samples_px[:, : len(truth), i], truth)
@@ -150,7 +191,23 @@ def score_fold(scene: Scene, fold: Fold, predictor, config: Config) -> FoldScore
                 rec["ade"].append(e[:m].mean()), rec["fde"].append(e[m - 1])
                 rec["cv_ade"].append(eb[:m].mean()), rec["cv_fde"].append(eb[m - 1])
                 rec["inside"].append(flags[m - 1])
+                rec["collide"].append(coll[h][0][j]), rec["cv_collide"].append(coll[h][1][j])
     return FoldScores(*(np.asarray(rec[k]) for k in FoldScores._fields))
+
+
+def _fold_collisions(scene, mean_px, base_px, scored, config) -> dict:
+    """``{H: (method flags (n,), CV flags (n,))}`` among the ``scored`` agents of one ``t0``."""
+    hmax = config.max_horizon
+    idx = [i for i, _ in scored]
+    valid = np.zeros((len(idx), hmax), bool)
+    for j, (_, tr) in enumerate(scored):
+        valid[j, : len(tr)] = True
+    out = {}
+    paths = [pixel_to_world(np.swapaxes(p[:, idx], 0, 1), scene.homography) for p in (mean_px, base_px)]
+    for h in config.horizons:
+        out[h] = tuple(collision_flags(q[:, :h], valid[:, :h], config.collision_radius_m)
+                       for q in paths)
+    return out
 
 
 def concat_scores(parts: list[FoldScores]) -> FoldScores:
@@ -192,6 +249,7 @@ def summarise(scores: FoldScores, config: Config, name: str) -> list[dict]:
             row.update({m: a.mean(), "cv_" + m: b.mean(), "d_" + m: a.mean() - b.mean(),
                         "ci_" + m: (ci.low, ci.high)})
         row["cover50"], row["cover90"] = scores.inside[s].mean(0)
+        row["collide"], row["cv_collide"] = scores.collide[s].mean(), scores.cv_collide[s].mean()
         rows.append(row)
     return rows
 
@@ -203,8 +261,8 @@ def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptio
     Fits are shared between variants that differ only in rollout options (:data:`FIT_FIELDS`).
     """
     folds = training_folds(scene, config, num_folds, stride)
-    train_ids = train_split(scene, config.num_train).train_ids
     split = train_split(scene, config.num_train)
+    train_ids = split.train_ids
     cache: dict = {}
     rows = []
     for name, opts in variants.items():
@@ -214,31 +272,41 @@ def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptio
             if isinstance(opts, int):
                 pred = SmoothedCV(opts)
             else:
-                fkey = (k,) + tuple(getattr(opts, f) for f in FIT_FIELDS)
-                if fkey not in cache:
-                    cache[fkey] = fit_on(scene, fold.fit_ids, train_ids, opts, config,
-                                         split.test_start_frame)
-                fit = cache[fkey]._replace(opts=opts)
-                pred = ResidualPredictor(fit, config)
+                gp = motion = None
+                if not opts.motion or opts.gp_gain > 0:
+                    gkey = ("gp", k) + tuple(getattr(opts, f) for f in FIT_FIELDS)
+                    if gkey not in cache:
+                        cache[gkey] = fit_on(scene, fold.fit_ids, train_ids, opts, config,
+                                             split.test_start_frame)
+                    gp = cache[gkey]._replace(opts=opts)
+                if opts.motion:
+                    mkey = ("motion", k) + tuple(getattr(opts, f) for f in MOTION_FIELDS)
+                    if mkey not in cache:
+                        cache[mkey] = fit_motion_on(scene, fold.fit_ids, opts, config,
+                                                    split.test_start_frame)
+                        log(f"  motion fit fold {k}: {cache[mkey].params}")
+                    motion = cache[mkey]
+                pred = ResidualPredictor(gp, config, motion=motion, opts=opts)
             parts.append(score_fold(scene, fold, pred, config))
         out = summarise(concat_scores(parts), config, name)
         rows += out
         log(f"{name}: {time.time() - t:.0f}s " + " ".join(
             f"H{r['H']}:{r['ade']:.2f}/{r['cv_ade']:.2f}[{r['ci_ade'][0]:+.2f},{r['ci_ade'][1]:+.2f}]"
-            f"c{r['cover50']:.2f},{r['cover90']:.2f}" for r in out))
+            f"F[{r['ci_fde'][0]:+.2f},{r['ci_fde'][1]:+.2f}]c{r['cover50']:.2f},{r['cover90']:.2f}"
+            f"x{r['collide']:.3f}/{r['cv_collide']:.3f}" for r in out))
     return rows
 
 
 def markdown(rows: list[dict], title: str) -> str:
     """A markdown table of :func:`summarise` rows."""
     lines = [f"### {title}", "", "| variant | H | ADE | CV ADE | diff [95% CI] | FDE | CV FDE | "
-             "diff [95% CI] | cov50 | cov90 |", "|" + "---|" * 10]
+             "diff [95% CI] | cov50 | cov90 | collide | CV collide |", "|" + "---|" * 12]
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['H']} | {r['ade']:.2f} | {r['cv_ade']:.2f} | {r['d_ade']:+.2f} "
             f"[{r['ci_ade'][0]:+.2f}, {r['ci_ade'][1]:+.2f}] | {r['fde']:.2f} | {r['cv_fde']:.2f} | "
             f"{r['d_fde']:+.2f} [{r['ci_fde'][0]:+.2f}, {r['ci_fde'][1]:+.2f}] | "
-            f"{r['cover50']:.2f} | {r['cover90']:.2f} |")
+            f"{r['cover50']:.2f} | {r['cover90']:.2f} | {r['collide']:.3f} | {r['cv_collide']:.3f} |")
     return "\n".join(lines)
 
 
@@ -325,25 +393,121 @@ def _coverage(scene: Scene, calls: dict, protocol: str, config: Config) -> dict:
     return {(protocol, h): tuple(np.mean(inside[h], axis=0)) for h in config.horizons}
 
 
+FOLD_COLUMNS = ("variant", "H", "n", "ade", "cv_ade", "d_ade", "ci_ade_low", "ci_ade_high", "fde",
+                "cv_fde", "d_fde", "ci_fde_low", "ci_fde_high", "cover50", "cover90", "collide",
+                "cv_collide")
+
+
+def fold_csv(rows: list[dict]) -> str:
+    """:func:`summarise` rows as CSV text (:data:`FOLD_COLUMNS`)."""
+    out = [",".join(FOLD_COLUMNS)]
+    for r in rows:
+        flat = dict(r, ci_ade_low=r["ci_ade"][0], ci_ade_high=r["ci_ade"][1],
+                    ci_fde_low=r["ci_fde"][0], ci_fde_high=r["ci_fde"][1])
+        out.append(",".join(f'"{flat[c]}"' if c == "variant" else
+                            (str(flat[c]) if isinstance(flat[c], (int, np.integer)) else
+                             f"{float(flat[c]):.6g}") for c in FOLD_COLUMNS))
+    return "\n".join(out) + "\n"
+
+
+def final_csv(table, paired: dict, coverage: dict) -> str:
+    """The final test's numbers as CSV text: ``kind`` ``table`` (rows of ``table.csv``),
+    ``paired`` (crowdgp - constant velocity), ``coverage`` (50/90)."""
+    out = ["kind,protocol,method,metric,horizon,units,value,ci_low,ci_high"]
+    for r in table:
+        if r.method in ("crowdgp", "constant_velocity", "ground_truth"):
+            out.append(f"table,{r.protocol},{r.method},{r.metric},{r.horizon},{r.units},"
+                       f"{r.value:.6g},{r.ci_low:.6g},{r.ci_high:.6g}")
+    for (protocol, metric, h, units), (d, lo, hi) in sorted(paired.items()):
+        out.append(f"paired,{protocol},crowdgp-constant_velocity,{metric},{h},{units},"
+                   f"{d:.6g},{lo:.6g},{hi:.6g}")
+    for (protocol, h), (c50, c90) in sorted(coverage.items()):
+        out.append(f"coverage,{protocol},crowdgp,cover50,{h},fraction,{c50:.6g},nan,nan")
+        out.append(f"coverage,{protocol},crowdgp,cover90,{h},fraction,{c90:.6g},nan,nan")
+    return "\n".join(out) + "\n"
+
+
+def final_markdown(table, paired: dict, coverage: dict, config: Config) -> str:
+    """ADE/FDE per H of crowdgp and constant velocity, paired differences, coverage, collisions."""
+    idx = {(r.protocol, r.method, r.metric, r.horizon, r.units): r for r in table}
+    lines = []
+    for protocol in PROTOCOLS:
+        lines += [f"### {protocol} protocol (px)", "",
+                  "| H | ADE crowdgp | ADE CV | diff [95% CI] | FDE crowdgp | FDE CV | diff [95% CI] "
+                  "| cov50 | cov90 |", "|" + "---|" * 9]
+        for h in config.horizons:
+            cells = [str(h)]
+            for metric in ("ade", "fde"):
+                a = idx.get((protocol, "crowdgp", metric, h, "px"))
+                b = idx.get((protocol, "constant_velocity", metric, h, "px"))
+                d, lo, hi = paired[(protocol, metric, h, "px")]
+                cells += [f"{a.value:.2f}" if a else "", f"{b.value:.2f}" if b else "",
+                          f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"]
+            c50, c90 = coverage[(protocol, h)]
+            lines.append("| " + " | ".join(cells + [f"{c50:.2f}", f"{c90:.2f}"]) + " |")
+        lines.append("")
+    lines += ["### collision rate (full protocol, fraction of predictions)", "",
+              "| H | crowdgp | constant velocity | true paths |", "|---|---|---|---|"]
+    for h in config.horizons:
+        vals = [idx.get(("full", m, "collision_rate", h, "fraction"))
+                for m in ("crowdgp", "constant_velocity", "ground_truth")]
+        lines.append(f"| {h} | " + " | ".join(f"{v.value:.3f}" if v else "" for v in vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
 DEFAULT_VARIANTS = {
     "smoothed_cv_3 (no model)": 3,
-    "crowdgp (default)": ResidualOptions(),
-    "- heading frame (image axes)": ResidualOptions(heading_frame=False),
-    "- goal input": ResidualOptions(use_goal=False),
-    "- grid input": ResidualOptions(use_grid=False),
-    "mean grid (paper line 8)": ResidualOptions(grid_mode="mean"),
-    "velocity target (not residual)": ResidualOptions(target="velocity"),
-    "K=1": ResidualOptions(velocity_window=1),
+    "crowdgp default (motion prior; pooled; speed-scaled; L=8)": ResidualOptions(),
+    "- per-agent pooling": ResidualOptions(motion_pool=False),
+    "- pooling - speed scaling": ResidualOptions(motion_pool=False, motion_speed=False),
+    "+ speed-scaled observation noise": ResidualOptions(motion_speed_noise=True),
+    "history L=4": ResidualOptions(history_steps=4),
+    "history L=16": ResidualOptions(history_steps=16),
+    "+ GP correction x0.25": ResidualOptions(gp_gain=0.25),
+    "+ GP correction x0.5": ResidualOptions(gp_gain=0.5),
+    "+ GP correction x1": ResidualOptions(gp_gain=1.0),
+    "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),
 }
 
 
-if __name__ == "__main__":  # pragma: no cover - the measurement behind the docstrings
-    import sys
+def main(argv=None) -> None:  # pragma: no cover - the measurement behind the docstrings
+    """``python -m crowdgp.analysis.ablation SCENE_DIR [--final] [--samples 32] [--stride 3]
+    [--out reports/beyond] [--stem fold_ablation] [--variants a,b]``: the fold ablation
+    (``STEM.{md,csv}``) or, with
+    ``--final``, the one test run (``final_test.{md,csv}``)."""
+    import argparse
+    from pathlib import Path
 
+    from crowdgp.atomic import write_text
     from crowdgp.scene import read_scene
 
+    ap = argparse.ArgumentParser(prog="python -m crowdgp.analysis.ablation")
+    ap.add_argument("scene")
+    ap.add_argument("--final", action="store_true")
+    ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--stride", type=int, default=3)
+    ap.add_argument("--bootstrap", type=int, default=300)
+    ap.add_argument("--variants", default="", help="comma-separated subset of DEFAULT_VARIANTS")
+    ap.add_argument("--out", default="reports/beyond")
+    ap.add_argument("--stem", default="fold_ablation", help="file name of the fold tables")
+    args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    sc = read_scene(sys.argv[1])
-    cfg = Config(num_samples=int(sys.argv[2]) if len(sys.argv) > 2 else 32)
-    res = run_ablation(sc, cfg, DEFAULT_VARIANTS, stride=int(sys.argv[3]) if len(sys.argv) > 3 else 1)
-    print(markdown(res, "training folds"))
+    scene = read_scene(args.scene)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.final:
+        cfg = Config(num_samples=args.samples, full_frame_stride=1)
+        table, paired, coverage, _ = final_test(scene, cfg)
+        write_text(out / "final_test.csv", final_csv(table, paired, coverage))
+        write_text(out / "final_test.md", final_markdown(table, paired, coverage, cfg))
+        return
+    cfg = Config(num_samples=args.samples, bootstrap_samples=args.bootstrap)
+    names = [v for v in args.variants.split(",") if v] or list(DEFAULT_VARIANTS)
+    rows = run_ablation(scene, cfg, {k: DEFAULT_VARIANTS[k] for k in names}, stride=args.stride,
+                        log=lambda m: print(m, flush=True))
+    write_text(out / f"{args.stem}.csv", fold_csv(rows))
+    write_text(out / f"{args.stem}.md", markdown(rows, "training folds") + "\n")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

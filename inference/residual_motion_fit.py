@@ -11,7 +11,7 @@ past the same way).
 Fit (:func:`fit_motion`): the MAP of :func:`crowdgp.models.residual_motion.motion_model`'s log
 joint (``numpyro.infer.util.log_density``) with scipy's L-BFGS-B on the jitted value and gradient
 over unconstrained parameters (logit phi, log sigma_d, log sigma_u, log sigma_r, log kappa,
-log pool), best of :data:`STARTS`, as in
+log kappa_r, log pool), best of :data:`STARTS`, as in
 :mod:`crowdgp.inference.residual_fit`.
 """
 
@@ -101,52 +101,62 @@ def motion_windows(scene: Scene, ped_ids: NDArray, *, history_steps: int, veloci
     return MotionWindows(*(np.asarray(out[k]) for k in MotionWindows._fields))
 
 
-def _sites(u, use_speed: bool, use_pool: bool) -> dict:
+def _sites(u, use_speed: bool, use_pool: bool, use_speed_noise: bool) -> dict:
     out = {"phi": jax.nn.sigmoid(u[0:2]), "sigma_d": jnp.exp(u[2:4]), "sigma_u": jnp.exp(u[4:6]),
            "sigma_r": jnp.exp(u[6:8])}
+    i = 8
     if use_speed:
-        out["kappa"] = jnp.exp(u[8:10])
+        out["kappa"] = jnp.exp(u[i : i + 2])
+        i += 2
+    if use_speed_noise:
+        out["kappa_r"] = jnp.exp(u[i : i + 2])
+        i += 2
     if use_pool:
-        out["pool"] = jnp.exp(u[-1])
+        out["pool"] = jnp.exp(u[i])
     return out
 
 
-def _neg_log_joint(u, hist, hist_mask, speed, future, future_mask, use_speed, use_pool):
-    sites = _sites(u, use_speed, use_pool)
-    logp, _ = log_density(motion_model, (hist, hist_mask, speed, future, future_mask),
-                          {"use_speed": use_speed, "use_pool": use_pool}, sites)
+def _neg_log_joint(u, hist, hist_mask, speed, future, future_mask, use_speed, use_pool,
+                   use_speed_noise):
+    sites = _sites(u, use_speed, use_pool, use_speed_noise)
+    kw = {"use_speed": use_speed, "use_pool": use_pool, "use_speed_noise": use_speed_noise}
+    logp, _ = log_density(motion_model, (hist, hist_mask, speed, future, future_mask), kw, sites)
     return -logp
 
 
 _value_and_grad = jax.jit(jax.value_and_grad(_neg_log_joint),
-                          static_argnames=("use_speed", "use_pool"))
+                          static_argnames=("use_speed", "use_pool", "use_speed_noise"))
 
 #: L-BFGS-B starts (logit phi, log sigma_d, log sigma_u, log sigma_r): the likelihood has a second
 #: mode with white velocity jitter and no observation noise; the best of both starts is kept
 STARTS = ((1.0, np.log(0.5), np.log(0.1), np.log(1.0)), (4.0, np.log(0.3), np.log(0.05), np.log(1.5)))
 
 
-def fit_motion(windows: MotionWindows, use_speed: bool = True, use_pool: bool = True) -> MotionFit:
+def fit_motion(windows: MotionWindows, use_speed: bool = True, use_pool: bool = True,
+               use_speed_noise: bool = False) -> MotionFit:
     """MAP of the motion prior on ``windows`` (module docstring); ``use_speed``: fit ``kappa``,
-    ``use_pool``: fit the per-agent pooling ``pool``."""
+    ``use_pool``: fit the per-agent pooling ``pool``, ``use_speed_noise``: fit ``kappa_r``."""
+    flags = {"use_speed": use_speed, "use_pool": use_pool, "use_speed_noise": use_speed_noise}
     args = tuple(jnp.asarray(a) for a in windows[:5])
 
     def fun(u):
-        val, grad = _value_and_grad(jnp.asarray(u), *args, use_speed=use_speed, use_pool=use_pool)
+        val, grad = _value_and_grad(jnp.asarray(u), *args, **flags)
         if not np.isfinite(float(val)):
             return 1e30, np.zeros_like(u)
         return float(val), np.asarray(grad, np.float64)
 
-    bounds = [(-8.0, 12.0)] * 2 + [(np.log(1e-4), np.log(1e2))] * (6 + 2 * use_speed)
+    bounds = [(-8.0, 12.0)] * 2 + [(np.log(1e-4), np.log(1e2))] * (6 + 2 * use_speed
+                                                                   + 2 * use_speed_noise)
     bounds += [(np.log(1e-2), np.log(1e4))] * use_pool
     best = None
     for start in STARTS:
-        u0 = np.concatenate([np.repeat(start, 2)] + ([np.log([0.5, 0.5])] if use_speed else [])
+        u0 = np.concatenate([np.repeat(start, 2)] + [np.log([0.5, 0.5])] * use_speed
+                            + [np.log([0.5, 0.5])] * use_speed_noise
                             + ([np.log([5.0])] if use_pool else []))
         res = scipy.optimize.minimize(fun, u0, jac=True, method="L-BFGS-B", bounds=bounds,
                                       options={"maxiter": 500, "ftol": 1e-10})
         if best is None or res.fun < best.fun:
             best = res
     res = best
-    params = params_from_sites(_sites(jnp.asarray(res.x), use_speed, use_pool))
+    params = params_from_sites(_sites(jnp.asarray(res.x), **flags))
     return MotionFit(params, -float(res.fun), bool(res.success), len(windows.hist))

@@ -81,7 +81,8 @@ def fit_motion_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
                        velocity_window=opts.velocity_window, horizon=config.max_horizon,
                        stride=MOTION_WINDOW_STRIDE, frame_stop=frame_stop,
                        heading_frame=opts.heading_frame)
-    return fit_motion(w, use_speed=opts.motion_speed, use_pool=opts.motion_pool)
+    return fit_motion(w, use_speed=opts.motion_speed, use_pool=opts.motion_pool,
+                      use_speed_noise=opts.motion_speed_noise)
 
 
 @register("crowdgp")

@@ -75,6 +75,7 @@ class ResidualOptions:
         history_steps: L, observed positions the motion prior's filter reads.
         motion_speed: the motion prior's innovations scale with the speed (``kappa``).
         motion_pool: each agent's variances carry its own partially pooled multiplier.
+        motion_speed_noise: the observation noise scales with the speed too (``kappa_r``).
         gp_gain: beta, the multiplier of the GP correction in the motion rollout (0: no GP).
     """
 
@@ -93,6 +94,7 @@ class ResidualOptions:
     history_steps: int = 8
     motion_speed: bool = True
     motion_pool: bool = True
+    motion_speed_noise: bool = False
     gp_gain: float = 0.0
 
     def __post_init__(self) -> None:

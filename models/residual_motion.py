@@ -34,7 +34,7 @@ predictive likelihood ``prod_windows prod_k N(y_{t+k} | mu_k, var_k)`` over trai
 each horizon's predictive density, which is what the calibration at each ``H`` measures.
 Priors (weak): ``phi ~ Beta(2, 1)``, ``sqrt(q_d) ~ LogNormal(log 0.5, 1.5)`` px/step,
 ``sqrt(q_u) ~ LogNormal(log 0.1, 1.5)``, ``sqrt(r) ~ LogNormal(log 1, 1.5)`` px,
-``kappa ~ LogNormal(log 0.5, 1.5)``, ``pool ~ LogNormal(log 5, 1.5)``.
+``kappa, kappa_r ~ LogNormal(log 0.5, 1.5)``, ``pool ~ LogNormal(log 5, 1.5)``.
 """
 
 from __future__ import annotations
@@ -68,7 +68,8 @@ class MotionParams(NamedTuple):
     Attributes: phi (unitless, in (0, 1)), q_d (px^2/step^2, deviation innovation), q_u
     (px^2/step^2, preferred-velocity random walk), r (px^2, observation noise), kappa (unitless,
     speed scaling of the innovations, :func:`speed_scaled`; 0 = none), pool (scalar, partial
-    pooling of each agent's variance multiplier, :func:`pooled_scale`; ``NO_POOL`` = none).
+    pooling of each agent's variance multiplier, :func:`pooled_scale`; ``NO_POOL`` = none),
+    kappa_r (unitless, speed scaling of the observation noise; 0 = none).
     """
 
     phi: Array
@@ -77,6 +78,7 @@ class MotionParams(NamedTuple):
     r: Array
     kappa: Array
     pool: Array
+    kappa_r: Array
 
 
 def transition(phi: ArrayLike, q_d: ArrayLike, q_u: ArrayLike) -> tuple[Array, Array]:
@@ -156,12 +158,14 @@ def predictive_moments(mean: ArrayLike, cov: ArrayLike, phi, q_d, q_u, r,
 
 
 def speed_scaled(params: MotionParams, speed: ArrayLike) -> MotionParams:
-    """The innovation variances of one agent: ``q * (1 + kappa speed / SPEED_UNIT)^2``.
+    """The variances of one agent: ``q * (1 + kappa speed / SPEED_UNIT)^2`` (``q_d``, ``q_u``) and
+    ``r * (1 + kappa_r speed / SPEED_UNIT)^2``.
 
     ``speed`` px/step is the mean of the last ``K`` observed steps' velocity (observed past only).
     """
     scale = (1.0 + params.kappa * jnp.asarray(speed) / SPEED_UNIT) ** 2
-    return params._replace(q_d=params.q_d * scale, q_u=params.q_u * scale)
+    scale_r = (1.0 + params.kappa_r * jnp.asarray(speed) / SPEED_UNIT) ** 2
+    return params._replace(q_d=params.q_d * scale, q_u=params.q_u * scale, r=params.r * scale_r)
 
 
 def filter_history(params: MotionParams, hist: ArrayLike, hist_mask: ArrayLike,
@@ -188,7 +192,8 @@ def window_moments(params: MotionParams, hist: Array, hist_mask: Array, speed: A
 
 
 def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future: ArrayLike | None,
-                 future_mask: ArrayLike, *, use_speed: bool = True, use_pool: bool = True) -> None:
+                 future_mask: ArrayLike, *, use_speed: bool = True, use_pool: bool = True,
+                 use_speed_noise: bool = False) -> None:
     """NumPyro model of the motion prior (module docstring).
 
     Args:
@@ -197,10 +202,11 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
         future: ``(W, H, 2)`` heading-frame future positions px (``None``: prior predictive).
         future_mask: ``(W, H)`` which future steps exist.
         use_speed: sample ``kappa`` (else ``kappa = 0``). use_pool: sample ``pool`` (else
-            ``NO_POOL``: every agent has the population's variances).
+            ``NO_POOL``: every agent has the population's variances). use_speed_noise: sample
+            ``kappa_r`` (else 0).
 
     Sites (batch ``(2,)``): ``phi``, ``sigma_d`` (sqrt q_d), ``sigma_u`` (sqrt q_u), ``sigma_r``
-    (sqrt r), ``kappa`` (with ``use_speed``); scalar ``pool`` (with ``use_pool``); observed ``y`` ``(W, H, 2)`` (masked where
+    (sqrt r), ``kappa`` (with ``use_speed``), ``kappa_r`` (with ``use_speed_noise``); scalar ``pool`` (with ``use_pool``); observed ``y`` ``(W, H, 2)`` (masked where
     ``future_mask`` is false).
     """
     hist, hist_mask, future_mask = jnp.asarray(hist), jnp.asarray(hist_mask), jnp.asarray(future_mask)
@@ -212,9 +218,11 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
         sr = numpyro.sample("sigma_r", dist.LogNormal(jnp.log(R_PRIOR[0]), R_PRIOR[1]))
         kappa = (numpyro.sample("kappa", dist.LogNormal(jnp.log(KAPPA_PRIOR[0]), KAPPA_PRIOR[1]))
                  if use_speed else jnp.zeros(2))
+        kappa_r = (numpyro.sample("kappa_r", dist.LogNormal(jnp.log(KAPPA_PRIOR[0]), KAPPA_PRIOR[1]))
+                   if use_speed_noise else jnp.zeros(2))
     pool = (numpyro.sample("pool", dist.LogNormal(jnp.log(POOL_PRIOR[0]), POOL_PRIOR[1]))
             if use_pool else jnp.asarray(NO_POOL))
-    params = MotionParams(phi, sd**2, su**2, sr**2, kappa, pool)
+    params = MotionParams(phi, sd**2, su**2, sr**2, kappa, pool, kappa_r)
     mu, var = jax.vmap(lambda h, hm, sp: window_moments(params, h, hm, sp, horizon))(
         hist, hist_mask, jnp.asarray(speed))
     obs_mask = jnp.broadcast_to(future_mask[..., None], mu.shape)
@@ -223,9 +231,11 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
 
 
 def params_from_sites(sites: dict) -> MotionParams:
-    """Site values (``phi``, ``sigma_d``, ``sigma_u``, ``sigma_r``, ``kappa``) -> :class:`MotionParams`."""
+    """Site values (``phi``, ``sigma_d``, ``sigma_u``, ``sigma_r``, optional ``kappa``, ``pool``,
+    ``kappa_r``) -> :class:`MotionParams`."""
     kappa = jnp.asarray(sites["kappa"]) if "kappa" in sites else jnp.zeros_like(sites["phi"])
     pool = jnp.asarray(sites["pool"]) if "pool" in sites else jnp.asarray(NO_POOL)
+    kappa_r = jnp.asarray(sites["kappa_r"]) if "kappa_r" in sites else jnp.zeros_like(sites["phi"])
     return MotionParams(jnp.asarray(sites["phi"]), jnp.asarray(sites["sigma_d"]) ** 2,
                         jnp.asarray(sites["sigma_u"]) ** 2, jnp.asarray(sites["sigma_r"]) ** 2,
-                        kappa, pool)
+                        kappa, pool, kappa_r)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -126,7 +128,7 @@ def _crowd(hist, robot=None, robot_goal=None):
 @pytest.fixture(scope="module")
 def small_fit():
     rng = np.random.default_rng(3)
-    opts = ResidualOptions(num_inducing=8)
+    opts = ResidualOptions(num_inducing=8, motion=False)  # the first attempt's rollout
     d = opts.input_dim(CFG.num_cells)
     x = np.abs(rng.normal(size=(40, d)))
     y = rng.normal(scale=0.5, size=(40, 2))
@@ -180,3 +182,176 @@ def test_gaussian_hdr_coverage_is_nominal():
     truth = rng.normal(size=(3000, 1, 2))
     inside = np.array([gaussian_hdr_inside(s, t) for t in truth])[:, 0]
     np.testing.assert_allclose(inside.mean(0), [0.5, 0.9], atol=0.03)
+
+
+# --- the motion prior (models/residual_motion.py) ------------------------------------------------
+
+from crowdgp.inference.residual_motion_fit import frame_of_history  # noqa: E402
+from crowdgp.inference.residual_rollout import motion_features, simulate_motion  # noqa: E402
+from crowdgp.models import residual_motion as rm  # noqa: E402
+
+
+def _mp(phi=0.8, q_d=0.5, q_u=0.02, r=1.0, kappa=0.0, pool=rm.NO_POOL, kappa_r=0.0):
+    return rm.MotionParams(*(jnp.full(2, float(v)) for v in (phi, q_d, q_u, r, kappa)),
+                           jnp.asarray(float(pool)), jnp.full(2, float(kappa_r)))
+
+
+def test_predictive_variance_matches_closed_form():
+    """Var p_k = a^T P0 a + q_u sum_i (k-i+1)^2 + q_d sum_i ((1-phi^(k-i+1))/(1-phi))^2 + r,
+    a = (1, k, sum_{j<=k} phi^j): the integrated damped-velocity process written out by hand."""
+    rng = np.random.default_rng(5)
+    phi, q_d, q_u, r, h = 0.7, 0.4, 0.03, 0.8, 12
+    m0 = rng.normal(size=3)
+    a = rng.normal(size=(3, 3))
+    p0 = a @ a.T + 0.1 * np.eye(3)
+    mu, var = rm.predictive_moments(m0, p0, phi, q_d, q_u, r, h)
+    for k in range(1, h + 1):
+        vec = np.array([1.0, k, sum(phi**j for j in range(1, k + 1))])
+        i = np.arange(1, k + 1)
+        want = (vec @ p0 @ vec + q_u * np.sum((k - i + 1.0) ** 2)
+                + q_d * np.sum(((1 - phi ** (k - i + 1)) / (1 - phi)) ** 2) + r)
+        np.testing.assert_allclose(var[k - 1], want, rtol=1e-10)
+        np.testing.assert_allclose(mu[k - 1], vec @ m0, rtol=1e-10)
+    # phi -> 1 with q_d alone: a velocity random walk, Var grows like k^3 / 3
+    _, v_rw = rm.predictive_moments(np.zeros(3), np.zeros((3, 3)), 1.0, 1.0, 0.0, 0.0, 200)
+    np.testing.assert_allclose(v_rw[-1] / 200**3, 1 / 3, rtol=0.02)
+
+
+def _dense_filter(y, phi, q_d, q_u, r):
+    """NumPy reference: condition the linear-Gaussian model (diffuse prior) densely."""
+    L = len(y)
+    f, q = (np.asarray(a) for a in rm.transition(phi, q_d, q_u))
+    m0, c0 = (np.asarray(a) for a in rm.initial_state(phi, q_d))
+    # state_t = F^t s0 + sum_{i<=t} F^(t-i) w_i: linear map from (s0, w_1..w_{L-1})
+    n_in = 3 + 3 * (L - 1)
+    maps = []
+    for t in range(L):
+        g = np.zeros((3, n_in))
+        g[:, :3] = np.linalg.matrix_power(f, t)
+        for i in range(1, t + 1):
+            g[:, 3 * i : 3 * i + 3] = np.linalg.matrix_power(f, t - i)
+        maps.append(g)
+    prior = np.zeros((n_in, n_in))
+    prior[:3, :3] = c0
+    for i in range(1, L):
+        prior[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] = q
+    obs = np.stack([g[0] for g in maps])
+    cyy = obs @ prior @ obs.T + r * np.eye(L)
+    csy = maps[-1] @ prior @ obs.T
+    mean = maps[-1] @ np.concatenate([m0, np.zeros(n_in - 3)]) + csy @ np.linalg.solve(cyy, y - obs[:, :3] @ m0)
+    cov = maps[-1] @ prior @ maps[-1].T - csy @ np.linalg.solve(cyy, csy.T)
+    return mean, cov
+
+
+def test_kalman_filter_matches_dense_conditioning_and_masks():
+    rng = np.random.default_rng(6)
+    y = np.cumsum(rng.normal(3.0, 1.0, 7))
+    args = (0.6, 0.5, 0.05, 1.2)
+    mean, cov, chi2, count = rm.kalman_filter(y, np.ones(7, bool), *args)
+    want_m, want_c = _dense_filter(y, *args)
+    np.testing.assert_allclose(mean, want_m, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(cov, want_c, rtol=1e-5, atol=1e-6)
+    assert int(count) == 5 and float(chi2) > 0
+    # left padding changes nothing but the (diffuse, DIFFUSE px^2) prior's spread at the start
+    yp = np.concatenate([[123.0, -4.0], y])
+    mp, cp, chi2p, countp = rm.kalman_filter(yp, np.r_[False, False, np.ones(7, bool)], *args)
+    np.testing.assert_allclose(mp, mean, rtol=1e-5)
+    np.testing.assert_allclose(chi2p, chi2, rtol=1e-5)
+    assert int(countp) == 5
+    # a common variance multiplier leaves the filtered mean alone and divides chi2
+    m3, c3, chi3, _ = rm.kalman_filter(y, np.ones(7, bool), 0.6, 1.5, 0.15, 3.6)
+    np.testing.assert_allclose(m3, mean, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(chi3, chi2 / 3.0, rtol=1e-4)  # the diffuse prior is not scaled
+
+
+def test_pooled_scale_is_inverse_gamma_posterior_mean():
+    from scipy.stats import invgamma
+
+    pool, chi2, n = 2.5, 17.0, 9
+    want = invgamma(pool + 1 + n / 2, scale=pool + chi2 / 2).mean()
+    np.testing.assert_allclose(rm.pooled_scale(chi2, n, pool), want, rtol=1e-12)
+    np.testing.assert_allclose(rm.pooled_scale(chi2, n, rm.NO_POOL), 1.0, atol=1e-9)
+
+
+def test_motion_model_log_density_by_hand():
+    rng = np.random.default_rng(7)
+    w, L, h = 3, 5, 4
+    hist = np.cumsum(rng.normal(2.0, 1.0, (w, L, 2)), axis=1)
+    hist -= hist[:, -1:]
+    hmask = np.ones((w, L), bool)
+    hmask[0, :2] = False
+    fut = np.cumsum(rng.normal(2.0, 1.0, (w, h, 2)), axis=1)
+    fmask = np.ones((w, h), bool)
+    fmask[1, 2:] = False
+    speed = rng.uniform(0, 10, w)
+    sites = {"phi": jnp.array([0.7, 0.9]), "sigma_d": jnp.array([0.6, 0.4]),
+             "sigma_u": jnp.array([0.1, 0.2]), "sigma_r": jnp.array([1.1, 0.9]),
+             "kappa": jnp.array([0.3, 0.8]), "kappa_r": jnp.array([0.2, 0.5]), "pool": jnp.asarray(3.0)}
+    got, _ = log_density(rm.motion_model, (hist, hmask, speed, fut, fmask),
+                         {"use_speed_noise": True}, sites)
+    params = rm.params_from_sites(sites)
+    want = 0.0
+    for i in range(w):
+        mu, var = rm.window_moments(params, jnp.asarray(hist[i]), jnp.asarray(hmask[i]), speed[i], h)
+        want += np.sum(norm(mu, np.sqrt(var)).logpdf(fut[i]) * fmask[i][:, None])
+    from scipy.stats import beta as beta_dist
+
+    for a in range(2):
+        want += beta_dist(*rm.PHI_PRIOR).logpdf(float(sites["phi"][a]))
+        for name, (loc, sc) in (("sigma_d", rm.QD_PRIOR), ("sigma_u", rm.QU_PRIOR),
+                                ("sigma_r", rm.R_PRIOR), ("kappa", rm.KAPPA_PRIOR),
+                                ("kappa_r", rm.KAPPA_PRIOR)):
+            want += lognorm(sc, scale=loc).logpdf(float(sites[name][a]))
+    want += lognorm(rm.POOL_PRIOR[1], scale=rm.POOL_PRIOR[0]).logpdf(3.0)
+    np.testing.assert_allclose(float(got), want, rtol=1e-8)
+
+
+def test_frame_of_history_heading_and_padding():
+    z = np.array([[0.0, 0.0], [0.0, 2.0], [0.0, 4.0], [0.0, 6.0]])  # walking towards +y
+    h, n, hist, mask, speed = frame_of_history(z, 6, 3)
+    np.testing.assert_allclose(h, [0.0, 1.0]), np.testing.assert_allclose(n, [-1.0, 0.0])
+    assert mask.tolist() == [False, False, True, True, True, True] and speed == pytest.approx(2.0)
+    np.testing.assert_allclose(hist[2:, 0], [-6.0, -4.0, -2.0, 0.0])
+    np.testing.assert_allclose(hist[:, 1], 0.0, atol=1e-12)
+
+
+def test_motion_rollout_mean_and_variance_are_closed_form():
+    """gp_gain = 0: the antithetic sample mean is the predictive mean exactly, the sample variance
+    approaches the predictive variance (rotated into the image), and the key decides the draw."""
+    opts = ResidualOptions(history_steps=6, velocity_window=2)
+    params = _mp(kappa=0.4, pool=2.0, kappa_r=0.3)
+    crowd = _crowd(_hist())
+    feats = residual_features(crowd, opts)
+    mf = motion_features(crowd, opts, feats.current.shape[0])
+    out = simulate_motion(params, None, feats, mf, jax.random.PRNGKey(0), horizon=6,
+                          num_samples=4000, opts=opts, grid_size=2, window_px=40.0)
+    s = np.asarray(out.samples)
+    for i in range(crowd.num_agents):
+        mu, var = rm.window_moments(params, jnp.asarray(mf.hist[i]), jnp.asarray(mf.hist_mask[i]),
+                                    mf.speed[i], 6)
+        rot = np.stack([mf.h0[i], mf.n0[i]], 1)  # frame -> image
+        want = crowd.current_px[i] + np.asarray(mu) @ rot.T
+        np.testing.assert_allclose(s[:, :, i].mean(0), want, rtol=1e-9, atol=1e-9)
+        cov = np.einsum("ski,skj->kij", s[:, :, i] - want, s[:, :, i] - want) / len(s)
+        want_cov = np.einsum("ia,ka,ja->kij", rot, np.asarray(var), rot)
+        np.testing.assert_allclose(cov, want_cov, rtol=0.1, atol=0.05 * want_cov.max())
+    again = simulate_motion(params, None, feats, mf, jax.random.PRNGKey(0), horizon=6,
+                            num_samples=4000, opts=opts, grid_size=2, window_px=40.0)
+    np.testing.assert_array_equal(np.asarray(again.samples), s)
+
+
+def test_motion_predictor_with_gp_correction(small_fit):
+    opts = dataclasses.replace(small_fit.opts, motion=True, gp_gain=0.5, history_steps=4)
+    from crowdgp.inference.residual_motion_fit import MotionFit
+
+    pred = ResidualPredictor(small_fit, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
+    crowd = _crowd(_hist(), robot=1, robot_goal=1)
+    p = pred.predict(crowd, 5, jax.random.PRNGKey(0))
+    assert p.samples_px.shape == (8, 5, 3, 2) and np.all(np.isfinite(p.samples_px))
+    np.testing.assert_allclose(p.goal_posterior[1], [0.0, 1.0], atol=1e-12)
+    off = ResidualPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1),
+                            opts=dataclasses.replace(opts, gp_gain=0.0))
+    q = off.predict(crowd, 5, jax.random.PRNGKey(0))
+    assert not np.allclose(p.mean_px, q.mean_px)  # the correction moves the prediction
+    with pytest.raises(ValueError, match="GP fit is needed"):
+        ResidualPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
