@@ -8,6 +8,10 @@ agents and the others). ``O_t`` counts every agent observed at ``t``.
 Arrays are padded (agents to the next power of two, at least 4; pairs to 16 or ``max_pairs``) so
 that the jitted simulator compiles for a few shapes only; padded agents have ``agent_mask = False`` and sit far
 away, padded pairs have ``pair_mask = False``.
+
+``own`` holds the same pairs with repeated grids collapsed exactly (:class:`CollapsedPairs`; see
+:mod:`crowdgp.models.gp`, "Exact collapse"): on ETH an agent's up to 64 pairs have 1-38 distinct
+grids (mostly <= 16), so the simulator factorises ``U x U`` instead of ``P x P`` matrices.
 """
 
 from __future__ import annotations
@@ -23,6 +27,22 @@ from crowdgp.models.grids import frame_grids_numpy
 FAR_AWAY = 1e7  # px: padded agents sit here, outside every window
 
 
+class CollapsedPairs(NamedTuple):
+    """Each agent's observed pairs with identical grids grouped (padded to ``U`` groups).
+
+    Attributes:
+        inputs: ``(N, U, M^2)`` distinct grids. mean: ``(N, U, 2)`` mean velocity per grid, px/step.
+        counts: ``(N, U)`` pairs per grid (0 on padding). within_ss: ``(N, U, 2)`` sum of squared
+            deviations from that mean. mask: ``(N, U)`` bool, real groups.
+    """
+
+    inputs: NDArray[np.float64]
+    mean: NDArray[np.float64]
+    counts: NDArray[np.float64]
+    within_ss: NDArray[np.float64]
+    mask: NDArray[np.bool_]
+
+
 class CrowdFeatures(NamedTuple):
     """Padded model inputs of one crowd.
 
@@ -35,6 +55,8 @@ class CrowdFeatures(NamedTuple):
             otherwise.
         goal_prior: ``(N, G)`` prior over goals (uniform by default; one-hot for the robot).
         num_agents: real agents (the first ``num_agents`` rows).
+        own: the same pairs collapsed by grid (:class:`CollapsedPairs`), or ``None`` (then the
+            simulator works on the raw pairs).
     """
 
     pair_grids: NDArray[np.float64]
@@ -46,6 +68,47 @@ class CrowdFeatures(NamedTuple):
     known_goal: NDArray[np.int64]
     goal_prior: NDArray[np.float64]
     num_agents: int
+    own: CollapsedPairs | None = None
+
+
+def collapse_pairs(pair_grids: NDArray, pair_velocities: NDArray, pair_mask: NDArray,
+                   max_pairs: int) -> CollapsedPairs:
+    """Group each agent's identical pair grids: ``(N, P, D)``, ``(N, P, 2)``, ``(N, P)`` ->
+    :class:`CollapsedPairs` padded to ``U = pair_bucket(max distinct grids, max_pairs)``."""
+    n, _, d = pair_grids.shape
+    agent, col = np.nonzero(pair_mask)
+    # one sort for all agents: rows (agent, grid) are unique groups
+    keys = np.concatenate([agent[:, None].astype(np.float64), pair_grids[agent, col]], axis=1)
+    order = np.lexsort(keys.T[::-1])  # rows sorted by agent, then grid (like np.unique(axis=0))
+    sk = keys[order]
+    first = np.ones(len(sk), bool)
+    first[1:] = np.any(sk[1:] != sk[:-1], axis=1)
+    uniq = sk[first]
+    inverse = np.empty(len(sk), np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    counts = np.bincount(inverse, minlength=len(uniq)).astype(np.float64)
+    v = pair_velocities[agent, col]
+    mean = np.stack([np.bincount(inverse, weights=v[:, a], minlength=len(uniq)) for a in range(2)], 1)
+    mean /= counts[:, None]
+    dev = (v - mean[inverse]) ** 2
+    ss = np.stack([np.bincount(inverse, weights=dev[:, a], minlength=len(uniq)) for a in range(2)], 1)
+    group_agent = uniq[:, 0].astype(np.int64)
+    per_agent = np.bincount(group_agent, minlength=n)
+    u_real = int(per_agent.max()) if len(uniq) else 0
+    u_pad = pair_bucket(u_real, max(max_pairs, u_real))
+    slot = np.arange(len(uniq)) - np.concatenate([[0], np.cumsum(per_agent)])[group_agent]
+    inputs = np.zeros((n, u_pad, d))
+    mean_out = np.zeros((n, u_pad, 2))
+    counts_out = np.zeros((n, u_pad))
+    ss_out = np.zeros((n, u_pad, 2))
+    mask = np.zeros((n, u_pad), bool)
+    inputs[group_agent, slot] = uniq[:, 1:]
+    mean_out[group_agent, slot] = mean
+    counts_out[group_agent, slot] = counts
+    ss_out[group_agent, slot] = ss
+    mask[group_agent, slot] = True
+    mean, counts, ss = mean_out, counts_out, ss_out
+    return CollapsedPairs(inputs, mean, counts, ss, mask)
 
 
 def pair_bucket(n: int, max_pairs: int) -> int:
@@ -109,4 +172,5 @@ def crowd_features(
     if crowd.robot is not None:
         known[crowd.robot] = crowd.robot_goal
         prior[crowd.robot] = np.eye(g)[crowd.robot_goal]
-    return CrowdFeatures(pair_grids, pair_vel, pair_mask, current, grid_now, agent_mask, known, prior, n)
+    own = collapse_pairs(pair_grids, pair_vel, pair_mask, max_pairs)
+    return CrowdFeatures(pair_grids, pair_vel, pair_mask, current, grid_now, agent_mask, known, prior, n, own)

@@ -50,8 +50,10 @@ class OursPredictor:
     def rollout(self, crowd: Crowd, horizon: int, key):
         c = self.config
         feats = crowd_features(crowd, c.grid_size, c.window_px, max_pairs=c.max_pairs)
+        # the simulator reads the collapsed pairs only: the raw ones stay out of its signature
+        slim = feats._replace(pair_grids=None, pair_velocities=None, pair_mask=None)
         out = simulate(
-            self.hyper, feats, key, self.train,
+            self.hyper, slim, key, self.train,
             horizon=horizon, num_samples=c.num_samples, grid_mode=self.grid_mode,
             grid_size=c.grid_size, window_px=c.window_px, jitter=c.jitter, min_pairs=c.min_pairs_for_goal,
         )

@@ -39,9 +39,22 @@ import jax.numpy as jnp
 from jax import Array
 from jax.scipy.special import logsumexp
 
-from crowdgp.inference.features import CrowdFeatures
-from crowdgp.models.gp import Collapsed, Hyper, Posterior, collapsed_noise, condition, mvn_log_density, predict_one
-from crowdgp.models.grids import frame_grids
+from jax.scipy.linalg import cho_solve
+
+from crowdgp.inference.features import CollapsedPairs, CrowdFeatures
+from crowdgp.models.gp import (
+    LOG_2PI,
+    Collapsed,
+    Hyper,
+    Posterior,
+    collapsed_noise,
+    condition,
+    masked_cov,
+    mvn_log_density,
+    predict_one,
+    within_group_log_density,
+)
+from crowdgp.models.grids import frame_grids, mean_frame_grids
 
 GRID_MODES = ("mean", "per_sample", "frozen")
 
@@ -85,8 +98,11 @@ def goal_log_likelihood(hyper: Hyper, feats: CrowdFeatures, jitter: float) -> Ar
 def goal_posterior(hyper: Hyper, feats: CrowdFeatures, jitter: float, min_pairs: int) -> tuple[Array, Array]:
     """Eq. 5: ``(N, G)`` posterior over goals and ``(N,)`` "too few pairs: prior used"."""
     ll = goal_log_likelihood(hyper, feats, jitter)
+    return _posterior_from_ll(ll, feats, jnp.sum(feats.pair_mask, axis=1), min_pairs)
+
+
+def _posterior_from_ll(ll: Array, feats: CrowdFeatures, n_pairs: Array, min_pairs: int) -> tuple[Array, Array]:
     log_prior = jnp.log(feats.goal_prior)
-    n_pairs = jnp.sum(feats.pair_mask, axis=1)
     used_prior = (n_pairs < min_pairs) | (feats.known_goal >= 0)
     logp = jnp.where(used_prior[:, None], log_prior, log_prior + ll)
     logp = logp - logsumexp(logp, axis=1, keepdims=True)
@@ -120,6 +136,60 @@ def condition_agents(
     per_goal = jax.vmap(per_axis, in_axes=(0, 0, None, None, None))
     per_agent = jax.vmap(per_goal, in_axes=(None, None, 0, 0, 0))
     return per_agent(hyper, train, feats.pair_grids, feats.pair_velocities, feats.pair_mask)
+
+
+def _condition_collapsed(h: Hyper, x: Array, ybar: Array, counts: Array, ss: Array, mask: Array,
+                         jitter: float, train: Collapsed | None) -> tuple[Posterior, Array]:
+    """One GP conditioned on an agent's collapsed own pairs (and ``train``'s), and eq. 4 of the
+    own pairs alone (the goal likelihood of eq. 5), from one Cholesky factorisation when ``train``
+    is ``None``.
+
+    The raw pairs carry noise ``sigma_n^2 + jitter`` each, so a group of ``n_k`` carries
+    ``(sigma_n^2 + jitter) / n_k`` (``masked_cov`` adds ``jitter`` itself): exactly the raw
+    computation of :func:`condition` / :func:`mvn_log_density`, with ``U`` instead of ``P`` rows.
+    """
+    n = jnp.where(mask, counts, 1.0)
+    noise = (h.sigma_n**2 + jitter) / n - jitter
+    own = Collapsed(x, ybar, counts, ss, mask)
+
+    def factor(xx, yy, nn, mm):
+        cov = masked_cov(h, xx, nn, mm, jitter)
+        chol = jnp.linalg.cholesky(cov)
+        r = jnp.where(mm, yy - h.mean, 0.0)
+        alpha = jnp.where(mm, cho_solve((chol, True), r), 0.0)
+        both = mm[:, None] & mm[None, :]
+        inverse = jnp.where(both, cho_solve((chol, True), jnp.eye(xx.shape[0], dtype=cov.dtype)), 0.0)
+        return Posterior(h, xx, mm, chol, alpha, inverse), r
+
+    post, r = factor(x, ybar, noise, mask)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(post.chol)))
+    ll = -0.5 * jnp.dot(r, post.alpha) - 0.5 * logdet - 0.5 * jnp.sum(mask) * LOG_2PI
+    ll = jnp.where(jnp.isfinite(ll), ll, -jnp.inf) + within_group_log_density(h, own, jitter)
+    if train is not None:
+        xx = jnp.concatenate([train.inputs, x])
+        yy = jnp.concatenate([train.mean, ybar])
+        nn = jnp.concatenate([collapsed_noise(h, train), noise])
+        post, _ = factor(xx, yy, nn, jnp.concatenate([train.mask, mask]))
+    return post, ll
+
+
+def condition_collapsed(hyper: Hyper, own: CollapsedPairs, train: Collapsed | None,
+                        jitter: float) -> tuple[Posterior, Array]:
+    """:func:`condition_agents` and :func:`goal_log_likelihood` on collapsed pairs: a Posterior of
+    batch ``(N, G, 2)`` and the ``(N, G)`` log likelihood (``hyper``: batch ``(G, 2)``)."""
+    if train is None:
+        fn = lambda h, x, y, c, s, m: _condition_collapsed(h, x, y, c, s, m, jitter, None)  # noqa: E731
+        fn = jax.vmap(fn, in_axes=(0, None, 1, None, 1, None))  # axes
+        fn = jax.vmap(fn, in_axes=(0, None, None, None, None, None))  # goals
+        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))  # agents
+        post, ll = fn(hyper, own.inputs, own.mean, own.counts, own.within_ss, own.mask)
+    else:
+        fn = lambda h, tr, x, y, c, s, m: _condition_collapsed(h, x, y, c, s, m, jitter, tr)  # noqa: E731
+        fn = jax.vmap(fn, in_axes=(0, 0, None, 1, None, 1, None))
+        fn = jax.vmap(fn, in_axes=(0, 0, None, None, None, None, None))
+        fn = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0))
+        post, ll = fn(hyper, train, own.inputs, own.mean, own.counts, own.within_ss, own.mask)
+    return post, jnp.sum(ll, axis=-1)
 
 
 @functools.partial(
@@ -158,8 +228,13 @@ def simulate(
     n = feats.current.shape[0]
     key_goal, key_eps = jax.random.split(key)
 
-    post_goal, used_prior = jax.vmap(lambda h: goal_posterior(h, feats, jitter, min_pairs))(hyper)
-    posts = jax.vmap(lambda h: condition_agents(h, feats, train, jitter))(hyper)  # (K, N, G, 2)
+    if feats.own is not None:  # collapsed own pairs: one factorisation per GP, U x U
+        posts, ll = jax.vmap(lambda h: condition_collapsed(h, feats.own, train, jitter))(hyper)
+        n_pairs = jnp.sum(feats.own.counts, axis=1)
+        post_goal, used_prior = jax.vmap(lambda x: _posterior_from_ll(x, feats, n_pairs, min_pairs))(ll)
+    else:
+        post_goal, used_prior = jax.vmap(lambda h: goal_posterior(h, feats, jitter, min_pairs))(hyper)
+        posts = jax.vmap(lambda h: condition_agents(h, feats, train, jitter))(hyper)  # (K, N, G, 2)
 
     draw_of_sample = jnp.arange(num_samples) % num_draws  # (S,)
     logits = jnp.log(post_goal[draw_of_sample])  # (S, N, G)
@@ -179,12 +254,12 @@ def simulate(
     else:
         # every sample reads the same grid: predict once per (draw, agent, goal, axis), then gather
 
-        def predictive(grids):  # grids (S, N, D), identical over S -> mean, var (S, N, 2)
+        def predictive(grid):  # grid (N, D), the one every sample reads -> mean, var (S, N, 2)
             fn = jax.vmap(predict_one, in_axes=(0, None))  # axes
             fn = jax.vmap(fn, in_axes=(0, None))  # goals
             fn = jax.vmap(fn, in_axes=(0, 0))  # agents
             fn = jax.vmap(fn, in_axes=(0, None))  # draws
-            mean, var = fn(posts, grids[0])  # (K, N, G, 2)
+            mean, var = fn(posts, grid)  # (K, N, G, 2)
             pick = lambda t: t[draw_of_sample[:, None], agent_idx, goals]  # noqa: E731
             return pick(mean), pick(var)
 
@@ -195,19 +270,30 @@ def simulate(
 
     eps = jax.random.normal(key_eps, (horizon, num_samples, n, 2), dtype=feats.current.dtype)
     pos0 = jnp.broadcast_to(feats.current, (num_samples, n, 2))
-    grid0 = jnp.broadcast_to(feats.grid_now, (num_samples,) + feats.grid_now.shape)
+    if grid_mode == "per_sample":
+        grid0 = jnp.broadcast_to(feats.grid_now, (num_samples,) + feats.grid_now.shape)
+    else:  # one grid for all samples: carried once, not S times
+        grid0 = jnp.asarray(feats.grid_now)
 
-    def step(carry, eps_h):
-        pos, grid = carry
-        mean, var = predictive(grid)
-        vel = mean + jnp.sqrt(var + noise_var) * eps_h
-        new_pos = pos + vel
-        if grid_mode == "frozen":
-            new_grid = grid
-        else:
-            g = grids_of(new_pos)
-            new_grid = jnp.broadcast_to(jnp.mean(g, axis=0), g.shape) if grid_mode == "mean" else g
-        return (new_pos, new_grid), new_pos
+    if grid_mode == "frozen":  # every step reads O_t: the predictive is computed once
+        mean0, var0 = predictive(grid0)
+        scale0 = jnp.sqrt(var0 + noise_var)
+
+        def step(carry, eps_h):
+            pos, grid = carry
+            new_pos = pos + (mean0 + scale0 * eps_h)
+            return (new_pos, grid), new_pos
+    else:
+
+        def step(carry, eps_h):
+            pos, grid = carry
+            mean, var = predictive(grid)
+            new_pos = pos + (mean + jnp.sqrt(var + noise_var) * eps_h)
+            if grid_mode == "mean":
+                new_grid = mean_frame_grids(new_pos, feats.agent_mask, grid_size, window_px)
+            else:
+                new_grid = grids_of(new_pos)
+            return (new_pos, new_grid), new_pos
 
     _, path = jax.lax.scan(step, (pos0, grid0), eps)  # (H, S, N, 2)
     return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0])

@@ -62,6 +62,26 @@ def occupancy_grid(
     )
 
 
+def _cell_onehots(positions: Array, present: Array, grid_size: int, window_px: float) -> tuple[Array, Array]:
+    """One-hot column and row cells of every (ego, other) pair: ``(K, K, M)`` each, float 0/1.
+
+    ``oa[i, j, a] = 1`` when other ``j`` lies in column ``a`` of ego ``i``'s window (and is a
+    present, finite agent other than ``i``); ``ob[i, j, b]`` likewise for rows. A cell count is
+    ``sum_j ob[i, j, b] * oa[i, j, a]``: a contraction instead of a scatter-add, which XLA on CPU
+    runs as one small batched matrix product (tested equal to :func:`occupancy_grid`).
+    """
+    k = positions.shape[-2]
+    cell = window_px / grid_size
+    offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
+    ab = jnp.floor((offset + window_px / 2.0) / cell)
+    valid = present[..., :, None] & present[..., None, :] & ~jnp.eye(k, dtype=bool)
+    valid = valid & jnp.all(jnp.isfinite(offset), axis=-1)
+    cells = jnp.arange(grid_size, dtype=positions.dtype)
+    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(positions.dtype)
+    ob = (ab[..., 1, None] == cells).astype(positions.dtype)
+    return oa, ob
+
+
 def frame_grids(
     positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float
 ) -> Array:
@@ -74,15 +94,26 @@ def frame_grids(
         ``(K, M*M)``; rows of absent agents are all zero.
     """
     positions = jnp.asarray(positions)
-    present = jnp.asarray(present)
-    k = positions.shape[0]
-    not_self = ~jnp.eye(k, dtype=bool)
+    present = jnp.asarray(present, dtype=bool)
+    oa, ob = _cell_onehots(positions, present, grid_size, window_px)
+    grids = jnp.einsum("ijb,ija->iba", ob, oa)  # (K, M_rows, M_cols): index a + M b
+    return grids.reshape(positions.shape[0], grid_size * grid_size)
 
-    def one(i):
-        return occupancy_grid(positions[i], positions, present & not_self[i], grid_size, window_px)
 
-    grids = jax.vmap(one)(jnp.arange(k))
-    return jnp.where(present[:, None], grids, 0.0)
+def mean_frame_grids(
+    positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float
+) -> Array:
+    """Mean over samples of :func:`frame_grids`: ``(S, K, 2)``, ``(K,)`` -> ``(K, M*M)``.
+
+    Line 8 of Algorithm 1 (the mean grid the next step reads), as one contraction over samples
+    and neighbours; counts are integers, so the sum is exact and equals the mean of the per-sample
+    grids bit for bit.
+    """
+    positions = jnp.asarray(positions)
+    present = jnp.broadcast_to(jnp.asarray(present, dtype=bool), positions.shape[:-1])
+    oa, ob = _cell_onehots(positions, present, grid_size, window_px)
+    grids = jnp.einsum("sijb,sija->iba", ob, oa) / positions.shape[0]
+    return grids.reshape(positions.shape[1], grid_size * grid_size)
 
 
 @functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))
