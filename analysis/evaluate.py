@@ -18,7 +18,9 @@ Protocols:
 
 Horizons: each ``H`` in ``config.horizons`` is its own call ``predict(crowd, H, key)``, unless
 ``predictor.horizon_independent`` (then one rollout of the longest ``H`` is cut to each ``H``, and
-:attr:`Evaluation.reused_rollout` says so). Where a track ends fewer than ``H`` steps after ``t0``
+:attr:`Evaluation.reused_rollout` says so). A method with ``predict_horizons(crowd, horizons,
+key) -> {H: Prediction}`` (IGP) is asked once for all horizons; it must return what one
+``predict`` call per ``H`` returns. Where a track ends fewer than ``H`` steps after ``t0``
 the prediction is scored until the end of the track (the paper: "we will predict only until the
 end of his path"); the method is still asked for ``H`` steps.
 
@@ -230,7 +232,9 @@ def _predict_horizons(predictor: Predictor, crowd, horizons: Sequence[int], key)
         pred = predictor.predict(crowd, hmax, key)
         mean = _checked(predictor, pred.mean_px, hmax, crowd)
         return {h: mean[:h] for h in horizons}, pred
-    means = {h: _checked(predictor, predictor.predict(crowd, h, key).mean_px, h, crowd) for h in horizons}
+    many = getattr(predictor, "predict_horizons", None)  # every horizon in one call (IGP)
+    preds = many(crowd, tuple(horizons), key) if many is not None else {h: predictor.predict(crowd, h, key) for h in horizons}
+    means = {h: _checked(predictor, preds[h].mean_px, h, crowd) for h in horizons}
     return means, None
 
 
@@ -403,14 +407,19 @@ def concat_rows(parts: Sequence[Rows]) -> Rows:
 # --- predictions.csv(.gz) ---------------------------------------------------------------------
 
 
+#: gzip level of predictions.csv.gz: level 1 writes 9x faster than 6 (measured on 43 MB of rows:
+#: 1.8 s vs 16.1 s on the loaded 2-core machine) for a 10 % larger file
+COMPRESS_LEVEL = 1
+
+
 @contextlib.contextmanager
-def _open_text(path: Path, mode: str) -> Iterator[io.TextIOBase]:
+def _open_text(path: Path, mode: str, compresslevel: int = COMPRESS_LEVEL) -> Iterator[io.TextIOBase]:
     """Text handle on ``path``; gzip (header ``mtime=0``, no file name) when it ends in .gz."""
     if path.suffix == ".gz":
         with (
             open(path, mode + "b") as raw,
             gzip.GzipFile(
-                filename="", mode=mode + "b", fileobj=raw, mtime=0, compresslevel=6
+                filename="", mode=mode + "b", fileobj=raw, mtime=0, compresslevel=compresslevel
             ) as gz,
             io.TextIOWrapper(gz, encoding="utf-8", newline="") as fh,
         ):
@@ -420,27 +429,48 @@ def _open_text(path: Path, mode: str) -> Iterator[io.TextIOBase]:
             yield fh
 
 
-def write_predictions(path: str | Path, rows: Rows, *, chunk: int = 100_000) -> None:
+def _column_text(name: str, values: NDArray) -> list[str]:
+    """The text of every value of one column, each distinct value formatted once.
+
+    Floats with ``repr`` (shortest text that reads back to the same double); ``scenario`` and
+    ``robot_id`` empty where :data:`MISSING`. Values repeat a lot (the truth of a point appears
+    once per method and horizon, a cut rollout once per horizon), so formatting the distinct values
+    and indexing is several times faster than formatting every row.
+    """
+    values = np.asarray(values)
+    if len(values) == 0:
+        return []
+    uniq, inverse = np.unique(values, return_inverse=True)
+    if name in STR_COLUMNS:
+        text = [str(v) for v in uniq.tolist()]
+    elif name in ("scenario", "robot_id"):
+        text = ["" if v == MISSING else str(v) for v in uniq.tolist()]
+    else:  # ints: str; floats: repr (NaN sorts last and formats as 'nan', as csv.writer does)
+        text = [repr(v) if isinstance(v, float) else str(v) for v in uniq.tolist()]
+    out = np.asarray(text, dtype=object)[inverse.reshape(-1)]
+    if values.dtype.kind == "f":  # 0.0 and -0.0 are one "distinct" value but two texts
+        zero = np.flatnonzero(values == 0.0)
+        out[zero] = [repr(v) for v in values[zero].tolist()]
+    return out.tolist()
+
+
+def write_predictions(path: str | Path, rows: Rows, *, chunk: int = 200_000) -> None:
     """Write ``predictions.csv`` (or ``.csv.gz``, byte-identical on reruns) atomically.
 
     Floats are written with ``repr`` (shortest text that reads back to the same double), so a
     table recomputed from the file equals the one computed in memory. Rows are formatted in
-    chunks of ``chunk`` and handed to the (gzip) stream as one block each.
+    chunks of ``chunk`` (each distinct value once, :func:`_column_text`) and handed to the (gzip)
+    stream as one block each.
     """
     path = Path(path)
-    cols = []
-    for name in COLUMNS:
-        values = rows[name].tolist()
-        if name in ("scenario", "robot_id"):
-            values = ["" if v == MISSING else v for v in values]
-        cols.append(values)
-    n = len(cols[0])
+    n = len(rows[COLUMNS[0]])
     # the temporary file ends like path (.gz or not), so _open_text picks the same format
     with atomic_path(path) as tmp, _open_text(tmp, "w") as fh:
         fh.write(",".join(COLUMNS) + "\n")
         for lo in range(0, n, chunk):
+            cols = [_column_text(name, rows[name][lo : lo + chunk]) for name in COLUMNS]
             buf = io.StringIO()
-            csv.writer(buf, lineterminator="\n").writerows(zip(*(c[lo : lo + chunk] for c in cols)))
+            csv.writer(buf, lineterminator="\n").writerows(zip(*cols))
             fh.write(buf.getvalue())
 
 

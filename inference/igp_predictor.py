@@ -7,10 +7,13 @@ hyperparameters, goal rule chosen on the training set); predicts with
 
 Shapes are padded to buckets so the jitted core compiles once per bucket, not once per call:
 agents to the next power of two (at least 4), history columns to the next power of two (at least
-8), the horizon to the next power of two (at least 8; the steps beyond ``H`` are sampled but
-left out of psi and of the output, which is exact: the first ``H`` steps of a GP sample over more
-steps are a sample over ``H`` steps). The weights depend on ``H`` (psi sums over ``t+1..t+H``),
-so ``horizon_independent`` is ``False``.
+64: masked history columns are exact no-ops, and a 65 x 65 factorisation costs less than another
+compilation, 2-10 s on the 2-core machine), the horizon to the next power of two (at least 8; the
+steps beyond ``H`` are sampled but left out of psi and of the output, which is exact: the first
+``H`` steps of a GP sample over more steps are a sample over ``H`` steps). The weights depend on
+``H`` (psi sums over ``t+1..t+H``), so ``horizon_independent`` is ``False``;
+:meth:`IGPPredictor.predict_horizons` predicts every horizon of an evaluation in one compiled
+call (:func:`~crowdgp.models.igp.igp_predict_horizons`: the same numbers as one call per ``H``).
 """
 
 from __future__ import annotations
@@ -19,20 +22,19 @@ import dataclasses
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.igp_fit import FitResult, GoalChoice, fit_hyperparams, goal_study
 from crowdgp.inference.predictors import Prediction, register
 from crowdgp.models.features import Split
-from crowdgp.models.igp import GoalSpec, IGPHyperparams, igp_predict
+from crowdgp.models.igp import GoalSpec, IGPHyperparams, igp_predict_horizons
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.scene import Scene
 
 MIN_AGENTS_PAD = 4
-MIN_HISTORY_PAD = 8
+MIN_HISTORY_PAD = 64
 MIN_HORIZON_PAD = 8
 
 
@@ -97,15 +99,25 @@ class IGPPredictor:
             horizon: ``H >= 1`` steps.
             key: a JAX PRNG key (or an int seed); the same key gives the same output.
         """
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        horizon = int(horizon)
+        return self.predict_horizons_detailed(crowd, (horizon,), key)[0]
+
+    def predict_horizons(self, crowd: Crowd, horizons, key) -> dict[int, Prediction]:
+        """``{H: predict(crowd, H, key)}`` for every ``H`` of ``horizons``, in one compiled call."""
+        out = self.predict_horizons_detailed(crowd, tuple(horizons), key)
+        return {int(hz): o.prediction for hz, o in zip(horizons, out)}
+
+    def predict_horizons_detailed(self, crowd: Crowd, horizons, key) -> list[IGPPrediction]:
+        """:meth:`predict_detailed` for each of ``horizons`` (the same key), one compiled call."""
+        horizons = tuple(horizons)
+        for horizon in horizons:
+            if int(horizon) != horizon or horizon < 1:
+                raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        horizons = tuple(int(hz) for hz in horizons)
         if isinstance(key, (int, np.integer)):
             key = jax.random.PRNGKey(int(key))
         n, t_len = crowd.observed.shape
         n_pad = bucket(n, MIN_AGENTS_PAD)
         t_pad = bucket(t_len, MIN_HISTORY_PAD)
-        h_pad = bucket(horizon, MIN_HORIZON_PAD)
         observed = np.asarray(crowd.observed, dtype=bool) & np.isfinite(crowd.history_px).all(-1)
         if not observed[:, -1].all():
             raise ValueError("every agent of a crowd must be observed at the prediction frame")
@@ -120,38 +132,38 @@ class IGPPredictor:
             known_goal[crowd.robot] = crowd.destinations_px[crowd.robot_goal]
             has_known[crowd.robot] = True
         cfg = self.config
-        out = igp_predict(
-            jnp.asarray(history),
-            jnp.asarray(obs),
-            jnp.asarray(agent_mask),
-            jnp.asarray(known_goal),
-            jnp.asarray(has_known),
+        results = igp_predict_horizons(
+            history, obs, agent_mask, known_goal, has_known,
             self.hyper,
             self.goal,
-            jnp.float64(cfg.igp_alpha),
-            jnp.float64(cfg.igp_h_px),
-            jnp.int32(horizon),
+            np.float64(cfg.igp_alpha),
+            np.float64(cfg.igp_h_px),
             key,
             num_samples=cfg.igp_samples,
-            horizon_pad=h_pad,
+            horizons=horizons,
             heading_steps=cfg.igp_heading_steps,
+            min_horizon_pad=MIN_HORIZON_PAD,
         )
-        cut = (slice(None, horizon), slice(None, n))
-        map_px = np.asarray(out.map_px[cut])
-        wmean = np.asarray(out.weighted_mean_px[cut])
-        point = map_px if cfg.igp_point == "map" else wmean
-        samples = np.asarray(out.resampled_px[:, :horizon, :n])
-        return IGPPrediction(
-            prediction=Prediction(mean_px=point, samples_px=samples),
-            map_px=map_px,
-            weighted_mean_px=wmean,
-            gp_mean_px=np.asarray(out.gp_mean_px[cut]),
-            log_weights=np.asarray(out.log_weights),
-            ess=float(out.ess),
-            goals_px=np.asarray(out.goals.position[:n]),
-            arrival_steps=np.asarray(out.goals.arrival[:n]),
-            goal_valid=np.asarray(out.goals.valid[:n]),
-        )
+        results = jax.device_get(results)  # one transfer for every horizon
+        preds = []
+        for horizon, out in zip(horizons, results):
+            cut = (slice(None, horizon), slice(None, n))
+            map_px = np.asarray(out.map_px[cut])
+            wmean = np.asarray(out.weighted_mean_px[cut])
+            point = map_px if cfg.igp_point == "map" else wmean
+            samples = np.asarray(out.resampled_px[:, :horizon, :n])
+            preds.append(IGPPrediction(
+                prediction=Prediction(mean_px=point, samples_px=samples),
+                map_px=map_px,
+                weighted_mean_px=wmean,
+                gp_mean_px=np.asarray(out.gp_mean_px[cut]),
+                log_weights=np.asarray(out.log_weights),
+                ess=float(out.ess),
+                goals_px=np.asarray(out.goals.position[:n]),
+                arrival_steps=np.asarray(out.goals.arrival[:n]),
+                goal_valid=np.asarray(out.goals.valid[:n]),
+            ))
+        return preds
 
 
 @register("igp")

@@ -268,7 +268,7 @@ def heading_goal(
     return Goal(goal, jnp.maximum(arrival, 1.0), valid)
 
 
-def agent_posterior(
+def agent_posterior_cov(
     positions: ArrayLike,
     observed: ArrayLike,
     goal: Goal,
@@ -286,8 +286,8 @@ def agent_posterior(
         hyper: both axes' hyperparameters. goal_noise_var: px^2. horizon: static ``H``.
 
     Returns:
-        mean ``(H, 2)`` px (absolute), and the Cholesky factors ``(2, H, H)`` of each axis'
-        posterior covariance (plus :data:`JITTER_PX2`).
+        mean ``(H, 2)`` px (absolute), and each axis' posterior covariance ``(2, H, H)``; the
+        leading ``h x h`` block is the covariance over the first ``h`` steps.
     """
     positions = jnp.asarray(positions)
     observed = jnp.asarray(observed, dtype=bool)
@@ -301,11 +301,24 @@ def agent_posterior(
 
     def one_axis(y, hp):
         noise = jnp.concatenate([jnp.full(t_len, hp.noise_var), jnp.asarray(goal_noise_var)[None]])
-        mean, cov = posterior(tau_obs, y, mask, noise, tau_test, hp)
-        return mean, jnp.linalg.cholesky(cov + JITTER_PX2 * jnp.eye(horizon))
+        return posterior(tau_obs, y, mask, noise, tau_test, hp)
 
-    mean, chol = jax.vmap(one_axis, in_axes=(1, 0))(y_obs, hyper.as_axes())
-    return mean.T + centre, chol
+    mean, cov = jax.vmap(one_axis, in_axes=(1, 0))(y_obs, hyper.as_axes())
+    return mean.T + centre, cov
+
+
+def agent_posterior(
+    positions: ArrayLike,
+    observed: ArrayLike,
+    goal: Goal,
+    hyper: IGPHyperparams,
+    goal_noise_var: ArrayLike,
+    horizon: int,
+) -> tuple[Array, Array]:
+    """:func:`agent_posterior_cov` with the Cholesky factors ``(2, H, H)`` of each axis' posterior
+    covariance (plus :data:`JITTER_PX2`) instead of the covariance."""
+    mean, cov = agent_posterior_cov(positions, observed, goal, hyper, goal_noise_var, horizon)
+    return mean, jnp.linalg.cholesky(cov + JITTER_PX2 * jnp.eye(horizon))
 
 
 # --- interaction potential -------------------------------------------------------------------
@@ -381,27 +394,44 @@ def igp_predict(
     Returns:
         :class:`IGPResult` (padded: slice ``[:H, :N]``).
     """
+    goals, mean, cov = _prepare(history, observed, agent_mask, known_goal, has_known_goal, hyper, spec,
+                                heading_steps, horizon_pad)
+    chol = jnp.linalg.cholesky(cov + JITTER_PX2 * jnp.eye(horizon_pad))
+    return _weigh(goals, mean, chol, agent_mask, alpha, h, horizon, key, num_samples, horizon_pad)
+
+
+def _prepare(history, observed, agent_mask, known_goal, has_known_goal, hyper, spec, heading_steps, horizon_pad):
+    """Goals and the independent posteriors ``(Np, Hp, 2)``, ``(Np, 2, Hp, Hp)`` of a padded crowd."""
     agent_mask = jnp.asarray(agent_mask, dtype=bool)
     real = jnp.asarray(observed, dtype=bool) & agent_mask[:, None]
     history = jnp.where(real[..., None], jnp.asarray(history, dtype=jnp.float64), 0.0)
     # a padded agent is "observed" at t alone, at 0: every factorisation stays well posed
     observed = real.at[:, -1].set(True)
-    n_pad = history.shape[0]
-
     goals = jax.vmap(heading_goal, in_axes=(0, 0, 0, 0, None, None))(
         history, observed, known_goal, has_known_goal, spec, heading_steps
     )
     goals = goals._replace(valid=goals.valid & agent_mask)
-    mean, chol = jax.vmap(agent_posterior, in_axes=(0, 0, 0, None, None, None))(
+    mean, cov = jax.vmap(agent_posterior_cov, in_axes=(0, 0, 0, None, None, None))(
         history, observed, goals, hyper, spec.noise_var, horizon_pad
     )  # (Np, Hp, 2), (Np, 2, Hp, Hp)
+    return goals, mean, cov
 
+
+def _joint_samples(mean, chol, key, num_samples, horizon_pad):
+    """``(K, Hp, Np, 2)`` joint samples of the independent posteriors (``mean`` ``(Np, Hp, 2)``,
+    ``chol`` ``(Np, 2, Hp, Hp)``) and the key of the resampling draw."""
+    n_pad = mean.shape[0]
     key_draw, key_resample = jax.random.split(key)
     eps = jax.random.normal(key_draw, (num_samples, n_pad, 2, horizon_pad), dtype=jnp.float64)
     dev = jnp.einsum("naij,knaj->kina", chol, eps)  # (K, Hp, Np, 2)
-    samples = jnp.transpose(mean, (1, 0, 2))[None] + dev
+    return jnp.transpose(mean, (1, 0, 2))[None] + dev, key_resample
 
-    step_mask = jnp.arange(1, horizon_pad + 1) <= horizon
+
+def _weigh_samples(goals, mean, samples, key_resample, agent_mask, alpha, h, horizon, num_samples) -> IGPResult:
+    """psi weights of joint ``samples`` over their first ``horizon`` steps, the points and the
+    resampled set."""
+    agent_mask = jnp.asarray(agent_mask, dtype=bool)
+    step_mask = jnp.arange(1, samples.shape[1] + 1) <= horizon
     log_psi = jax.vmap(log_interaction_potential, in_axes=(0, None, None, None, None))(
         samples, agent_mask, step_mask, alpha, h
     )
@@ -419,3 +449,55 @@ def igp_predict(
         ess=1.0 / jnp.sum(w**2),
         goals=goals,
     )
+
+
+def _weigh(goals, mean, chol, agent_mask, alpha, h, horizon, key, num_samples, horizon_pad) -> IGPResult:
+    """Joint samples from the posteriors and their psi weights over the first ``horizon`` steps."""
+    samples, key_resample = _joint_samples(mean, chol, key, num_samples, horizon_pad)
+    return _weigh_samples(goals, mean, samples, key_resample, agent_mask, alpha, h, horizon, num_samples)
+
+
+def horizon_pad_of(horizon: int, minimum: int = 8) -> int:
+    """The padded horizon of ``H``: the smallest power of two ``>= max(H, minimum)``."""
+    n = max(int(horizon), minimum)
+    return 1 << (n - 1).bit_length()
+
+
+@partial(jax.jit, static_argnames=("num_samples", "horizons", "heading_steps", "min_horizon_pad"))
+def igp_predict_horizons(
+    history: ArrayLike,
+    observed: ArrayLike,
+    agent_mask: ArrayLike,
+    known_goal: ArrayLike,
+    has_known_goal: ArrayLike,
+    hyper: IGPHyperparams,
+    spec: GoalSpec,
+    alpha: ArrayLike,
+    h: ArrayLike,
+    key: Array,
+    *,
+    num_samples: int,
+    horizons: tuple[int, ...],
+    heading_steps: int,
+    min_horizon_pad: int = 8,
+) -> tuple[IGPResult, ...]:
+    """:func:`igp_predict` for several horizons in one call: one :class:`IGPResult` per ``H``.
+
+    The same numbers as one :func:`igp_predict` call per ``H`` with ``horizon_pad =
+    horizon_pad_of(H)`` and the same key (up to float round-off): the goals and the history's
+    factorisation are shared, the posterior over ``Hp`` steps is the leading block of the one over
+    the longest padded horizon, and each padded horizon draws its own normals from the key as
+    :func:`igp_predict` does. Result ``i`` is padded to ``horizon_pad_of(horizons[i])`` steps.
+    """
+    pads = sorted({horizon_pad_of(hz, min_horizon_pad) for hz in horizons})
+    goals, mean, cov = _prepare(history, observed, agent_mask, known_goal, has_known_goal, hyper, spec,
+                                heading_steps, pads[-1])
+    by_pad = {}
+    for hp in pads:
+        chol = jnp.linalg.cholesky(cov[..., :hp, :hp] + JITTER_PX2 * jnp.eye(hp))
+        by_pad[hp] = (mean[:, :hp],) + _joint_samples(mean[:, :hp], chol, key, num_samples, hp)
+    out = []
+    for hz in horizons:
+        m, samples, key_resample = by_pad[horizon_pad_of(hz, min_horizon_pad)]
+        out.append(_weigh_samples(goals, m, samples, key_resample, agent_mask, alpha, h, hz, num_samples))
+    return tuple(out)

@@ -18,7 +18,9 @@ from crowdgp.models.igp import (
     IGPHyperparams,
     effective_sample_size,
     heading_goal,
+    horizon_pad_of,
     igp_predict,
+    igp_predict_horizons,
     log_interaction_potential,
     log_marginal_likelihood,
     posterior,
@@ -273,12 +275,38 @@ def test_buckets_avoid_recompiling(toy_scene):
     pred = _predictor(igp_samples=16)
     crowd = observe_crowd(toy_scene, 42)
     pred.predict(crowd, 3, 0)
-    size = igp_predict._cache_size()
-    pred.predict(crowd, 5, 1)  # same horizon bucket (8)
+    size = igp_predict_horizons._cache_size()
+    pred.predict(crowd, 3, 1)  # another key
     other = observe_crowd(toy_scene, 54, max_history=6)  # other N and T, same buckets
     assert other.observed.shape != crowd.observed.shape
     pred.predict(other, 3, 2)
-    assert igp_predict._cache_size() == size
+    assert igp_predict_horizons._cache_size() == size
+
+
+def test_all_horizons_in_one_call_equal_one_call_per_horizon(toy_scene):
+    """igp_predict_horizons (shared goals, factorisation, leading blocks) = igp_predict per H."""
+    crowd = observe_crowd(toy_scene, 42)
+    crowd = crowd._replace(robot=0, robot_goal=0)
+    horizons = (1, 2, 5, 10, 20)
+    inputs = list(_inputs(crowd, 16))
+    inputs[3][0], inputs[4][0] = crowd.destinations_px[0], True  # a robot with a known goal
+    key = jax.random.PRNGKey(7)
+    many = igp_predict_horizons(*inputs, HYPER, SPEC, 0.99, 20.0, key, num_samples=64,
+                                horizons=horizons, heading_steps=5)
+    for hz, out in zip(horizons, many):
+        one = igp_predict(*inputs, HYPER, SPEC, 0.99, 20.0, hz, key, num_samples=64,
+                          horizon_pad=horizon_pad_of(hz), heading_steps=5)
+        assert out.samples_px.shape == one.samples_px.shape
+        for name in ("map_px", "weighted_mean_px", "gp_mean_px", "samples_px", "resampled_px"):
+            np.testing.assert_allclose(getattr(out, name), getattr(one, name), rtol=0, atol=1e-8, err_msg=name)
+        np.testing.assert_allclose(out.log_weights, one.log_weights, rtol=0, atol=1e-8)
+    # and the predictor's per-horizon answers are these
+    pred = _predictor(igp_samples=64)
+    both = pred.predict_horizons(crowd, horizons, key)
+    for hz in horizons:
+        single = pred.predict(crowd, hz, key)
+        np.testing.assert_allclose(both[hz].mean_px, single.mean_px, rtol=0, atol=1e-8)
+        assert both[hz].mean_px.shape == (hz, crowd.num_agents, 2)
 
 
 def test_fit_on_toy_tracks_increases_likelihood(toy_scene):
