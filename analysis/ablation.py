@@ -34,25 +34,41 @@ smoothed CV, K=3 (no model)            -0.62 / -0.82         -0.86 / -1.16      
                                                                                    -0.98 [-2.57,+0.75]
 motion prior, no speed/pool, L=8       -0.59 / -0.85         -0.89 / -1.27         -1.14 [-1.95,-0.24] /
 (phi/q/r only; first prototype)                                                    -1.34 [-2.94,+0.50]
-motion prior + speed scaling           -0.60 / -0.82         -0.93 / -1.36         -1.34 [-2.21,-0.42] /
-                                                                                   -1.74 [-3.43,+0.05]
-**default**: + per-agent pooling       -0.63 /               -0.98 /               -1.41 [-2.18,-0.58] /
-(FDE: interval only was logged)        [-1.18,-0.56]         [-2.07,-0.80]         [-3.45,-0.12]
+motion prior + speed scaling           -0.60 / -0.82         -0.93 / -1.35         -1.34 [-2.21,-0.42] /
+                                                                                   -1.74 [-3.43,+0.06]
++ per-agent pooling (gp_gain 0)        -0.63 / -0.87         -0.98 / -1.45         -1.41 [-2.18,-0.58] /
+                                                                                   -1.87 [-3.45,-0.12]
+**default**: + GP correction x0.25     -0.72 [-0.94,-0.47] / -1.30 [-1.76,-0.84] / -3.07 [-4.26,-2.00] /
+                                       -1.01 [-1.33,-0.66]   -2.14 [-2.90,-1.35]   -6.10 [-8.60,-3.54]
++ GP correction x1                     -0.64 / -0.87         -0.84 / -0.97         +0.49 [-1.66,+3.19] /
+                                                                                   +3.02 [-1.91,+9.58]
++ GP correction x0.5                   -0.73 / -1.01         -1.20 / -1.77         -1.79 [-3.37,-0.12] /
+                                                                                   -2.61 [-6.15,+1.54]
 =====================================  ====================  ====================  ====================
 
-The default is the only variant whose every ADE and FDE interval at H >= 2 lies below zero (all
-intervals at H = 2, 5, 10 of every motion variant do); its coverage (50 / 90) at H = 1, 2, 5, 10,
-20 is 0.71/0.91, 0.60/0.87, 0.58/0.86, 0.54/0.87, 0.53/0.87 (pooling brought the 50% region from
-0.62/0.62/0.58/0.57 at H = 2..20 to 0.60/0.58/0.54/0.53 — confounded with the second fit start,
-which changed fold 0's fit at the same time); its predicted-collision rate at H = 20 is 0.023 against constant velocity's 0.040
-(H = 5: 0.000 vs 0.028). The GP correction row (``gp_gain = 0.5``) and the variant table are in
-``reports/beyond/fold_ablation.md`` (``python -m crowdgp.analysis.ablation SCENE``). The
-prototype rows without pooling were fitted from one L-BFGS-B start (a second likelihood mode,
-white velocity jitter without observation noise, was found in fold 0); the default uses the best
-of :data:`crowdgp.inference.residual_motion_fit.STARTS`.
+Choice: the GP correction with gain 0.25 (``ResidualOptions.gp_gain``): every ADE and FDE interval
+at H >= 2 below zero (as for the motion prior alone), and better than the motion prior alone at
+every H (ADE 3.01 / 5.26 / 8.47 / 12.85 px at H = 2 / 5 / 10 / 20 against 3.10 / 5.58 / 9.36 /
+14.51); gain 0.5 is worse than 0.25 at H >= 5 and its FDE interval at H = 20 crosses zero (the
+along-track deviation barely decays, phi ~ 1, so the correction accumulates). Coverage (50 / 90)
+of the default at H = 1, 2, 5, 10, 20: 0.71/0.90, 0.63/0.86, 0.56/0.87, 0.55/0.86, 0.53/0.86;
+predicted-collision rate at H = 20: 0.028 against constant velocity's 0.040 (0.006 vs 0.040 at
+H = 10). The motion prior alone (gp_gain 0): coverage 0.71/0.91, 0.60/0.87, 0.58/0.86,
+0.54/0.87, 0.53/0.87; collisions 0.023 vs 0.040 at H = 20. Pooling (same two fit starts with
+and without it) brought the 50% region from 0.63/0.61/0.56/0.55 at H = 2..20 to
+0.60/0.58/0.54/0.53 and the FDE interval at H = 20 from [-3.43, +0.06] to [-3.45, -0.12].
+Speed-scaled observation noise (``motion_speed_noise``) moved the 50% region closer to nominal
+(0.61/0.55/0.51/0.49) but lost 0.1-0.3 px of ADE at H >= 5 and its FDE interval at H = 20 crosses
+zero (+0.50): not taken. Every number of every variant:
+``reports/beyond/fold_ablation.md`` / ``.csv`` (``python -m crowdgp.analysis.ablation SCENE``).
+The first prototype row (no speed scaling, no pooling, in ``/tmp`` before the CLI existed) was
+fitted from one L-BFGS-B start; fold 0's fits of the later rows sit in a second likelihood mode
+(white lateral velocity jitter, phi ~ 0.01, small lateral observation noise) that the best of
+:data:`crowdgp.inference.residual_motion_fit.STARTS` keeps.
 
-What did not reach the target: the 50% region is too wide at short horizons (0.71 at H = 1, 0.60
-at H = 2, 0.58 at H = 5 for nominal 0.50; the 90% region is within 5 points at every H).
+What did not reach the target on the folds: the 50% region is too wide at short horizons (default:
+0.71 at H = 1, 0.63 at H = 2, 0.56 at H = 5 for nominal 0.50; within 5 points from H = 10); the
+90% region is within 5 points at every H (0.86 - 0.90).
 
 First attempt (kept as ``ResidualOptions(motion=False)``), measured last session on the same folds
 (ADE px, (variant - constant velocity) with its paired 95% interval; cov50/cov90 the Gaussian-HDR
@@ -457,13 +473,13 @@ def final_markdown(table, paired: dict, coverage: dict, config: Config) -> str:
 
 DEFAULT_VARIANTS = {
     "smoothed_cv_3 (no model)": 3,
-    "crowdgp default (motion prior; pooled; speed-scaled; L=8)": ResidualOptions(),
-    "- per-agent pooling": ResidualOptions(motion_pool=False),
-    "- pooling - speed scaling": ResidualOptions(motion_pool=False, motion_speed=False),
-    "+ speed-scaled observation noise": ResidualOptions(motion_speed_noise=True),
-    "history L=4": ResidualOptions(history_steps=4),
-    "history L=16": ResidualOptions(history_steps=16),
-    "+ GP correction x0.25": ResidualOptions(gp_gain=0.25),
+    "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)": ResidualOptions(gp_gain=0.0),
+    "- per-agent pooling": ResidualOptions(motion_pool=False, gp_gain=0.0),
+    "- pooling - speed scaling": ResidualOptions(motion_pool=False, motion_speed=False, gp_gain=0.0),
+    "+ speed-scaled observation noise": ResidualOptions(motion_speed_noise=True, gp_gain=0.0),
+    "history L=4": ResidualOptions(history_steps=4, gp_gain=0.0),
+    "history L=16": ResidualOptions(history_steps=16, gp_gain=0.0),
+    "crowdgp default: motion prior + GP correction x0.25": ResidualOptions(),
     "+ GP correction x0.5": ResidualOptions(gp_gain=0.5),
     "+ GP correction x1": ResidualOptions(gp_gain=1.0),
     "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),

@@ -76,7 +76,9 @@ class ResidualOptions:
         motion_speed: the motion prior's innovations scale with the speed (``kappa``).
         motion_pool: each agent's variances carry its own partially pooled multiplier.
         motion_speed_noise: the observation noise scales with the speed too (``kappa_r``).
-        gp_gain: beta, the multiplier of the GP correction in the motion rollout (0: no GP).
+        gp_gain: beta, the multiplier of the GP correction in the motion rollout (0: no GP;
+            0.25 chosen on the training folds: H=20 ADE 12.85 px against 14.51 without the GP,
+            14.13 with 0.5, constant velocity 15.92).
     """
 
     velocity_window: int = 3
@@ -95,7 +97,7 @@ class ResidualOptions:
     motion_speed: bool = True
     motion_pool: bool = True
     motion_speed_noise: bool = False
-    gp_gain: float = 0.0
+    gp_gain: float = 0.25
 
     def __post_init__(self) -> None:
         if self.history_steps < 2 or self.gp_gain < 0:
