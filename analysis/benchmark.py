@@ -8,8 +8,17 @@ tested against its slow reference in the test suite.
   against scikit-learn's ``GaussianProcessRegressor`` with ``ConstantKernel * RBF(ARD) +
   WhiteKernel`` on the same raw pairs, same bounds, same number of restarts; also the log
   marginal likelihood per GP on both sides (ours must be >= sklearn's - 1e-3).
-- ``predict``: Algorithm 1 for an N = 11 crowd, S = 100, H = 20, goals marginalised, against the
-  plain NumPy loop implementation kept as the tests' oracle (``inference/rollout_reference.py``).
+- ``predict``: Algorithm 1 for an N = 11 crowd of ETH, S = 100, H = 20, goals marginalised,
+  against the plain NumPy loop implementation kept as the tests' oracle
+  (``inference/rollout_reference.py``); compile time reported separately.
+- ``reproduce``: ``crowdgp reproduce`` (MAP, both protocols, every method) end to end in a fresh
+  process (imports and compilations included, no stage reused); its peak memory from ``run.json``.
+  No reference (``reference`` null).
+- Scaling (not a target): prediction time against N, S and H (:func:`prediction_scaling`), a table
+  in ``benchmarks.md`` and ``prediction_scaling.png``.
+
+``run_benchmarks`` runs :data:`BENCHES` in order (each ``fn(ctx) -> result dict``) and then the
+scaling study; another target is one more function in that list.
 """
 
 from __future__ import annotations
@@ -22,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdgp.atomic import write_text
+from crowdgp.atomic import atomic_path, write_text
 from crowdgp.config import Config
 from crowdgp.provenance import package_versions
 
@@ -102,21 +111,33 @@ def bench_map_fit(scene, config: Config, repeats: int) -> dict:
     )
 
 
-def bench_predict(scene, config: Config, repeats: int, fit) -> dict:
-    import jax
-
+def crowd_of_size(scene, config: Config, size: int):
+    """A real ETH crowd of exactly ``size`` agents: a scenario frame if one has them all, else the
+    first frame of the scene with ``size`` agents observed there and the step before."""
     from crowdgp.analysis.scenarios import select_scenarios
     from crowdgp.inference.crowd import observe_crowd
+
+    for sc in select_scenarios(scene, config):
+        for f in sc.frames(scene):
+            if int(f) == int(scene.frames[0]):
+                continue
+            c = observe_crowd(scene, int(f), universe=sc.ped_ids)
+            if c.num_agents == size:
+                return c
+    both = scene.present[1:] & scene.present[:-1]  # observed at t and the step before
+    hits = np.flatnonzero(both.sum(axis=1) == size) + 1
+    if hits.size:
+        return observe_crowd(scene, int(scene.frames[hits[0]]))
+    raise ValueError(f"no frame of the scene has a crowd of {size} agents")
+
+
+def bench_predict(scene, config: Config, repeats: int, fit, num_agents: int = 11) -> dict:
+    import jax
+
     from crowdgp.inference.ours_predictor import OursPredictor
 
     cfg = config.replace(num_samples=100)
-    sc = select_scenarios(scene, cfg)[0]
-    frames = sc.frames(scene)
-    crowd = None
-    for f in frames:  # the first frame where all 11 pedestrians are present, else the fullest
-        c = observe_crowd(scene, int(f), universe=sc.ped_ids)
-        if crowd is None or c.num_agents > crowd.num_agents:
-            crowd = c
+    crowd = crowd_of_size(scene, cfg, num_agents)
     pred = OursPredictor(fit, cfg)
     t0 = time.perf_counter()
     feats, out = pred.rollout(crowd, 20, jax.random.key(0))
@@ -141,7 +162,125 @@ def bench_predict(scene, config: Config, repeats: int, fit) -> dict:
     ref_times = _timeit(ref_call, max(1, repeats // 2))
     reference = "plain NumPy loop implementation of Algorithm 1 (the tests' oracle)"
     return _result("predict", ours, reference, ref_times, "< 5 ms per call (N=11, S=100, H=20)",
-                   bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(crowd.num_agents))
+                   bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(crowd.num_agents),
+                   frame=int(crowd.frame))
+
+
+def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
+    """``crowdgp reproduce`` end to end in a fresh process: wall time and its own peak memory."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="crowdgp-bench-reproduce-") as tmp:
+        out = Path(tmp) / "out"
+        default = Config().to_dict()
+        sets = [f"{k}={json.dumps(v)}" for k, v in config.to_dict().items() if v != default[k]]
+        cmd = [sys.executable, "-c", "import sys; from crowdgp.cli import main; sys.exit(main())",
+               "reproduce", "--data", str(scene.source), "--out", str(out), "--no-progress", "--no-resume"]
+        cmd += [a for kv in sets for a in ("--set", kv)]
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"))
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"crowdgp reproduce failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+        run = json.loads((out / "run.json").read_text())
+    target = "< 120 s end to end (MAP, both protocols, all methods)"
+    return _result("reproduce", [wall], None, None, target, bool(wall < 120.0 and not quick),
+                   peak_memory_mib=run.get("peak_memory_mib"), stage_seconds=run.get("stage_seconds"),
+                   quick=quick)
+
+
+def synthetic_crowd(scene, num_agents: int, history: int = 8, seed: int = 0):
+    """A crowd of ``num_agents`` walkers spread over the scene (scaling study only): each walks
+    straight at 3-7 px/step for ``history`` steps, from points on a jittered lattice 30 px apart
+    around the scene's centre (so that neighbours fall in each other's windows)."""
+    from crowdgp.inference.crowd import Crowd
+
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(num_agents)))
+    centre = np.nanmean(scene.px[scene.present], axis=0)
+    lattice = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:num_agents]
+    start = centre + 30.0 * (lattice - side / 2) + rng.uniform(-5, 5, (num_agents, 2))
+    angle = rng.uniform(0, 2 * np.pi, num_agents)
+    vel = rng.uniform(3, 7, (num_agents, 1)) * np.stack([np.cos(angle), np.sin(angle)], 1)
+    steps = np.arange(history) - (history - 1)
+    hist = start[:, None, :] + steps[None, :, None] * vel[:, None, :]
+    return Crowd(
+        agent_ids=np.arange(num_agents), history_px=hist, observed=np.ones((num_agents, history), bool),
+        others_px=np.zeros((0, history, 2)), others_observed=np.zeros((0, history), bool),
+        frames=np.arange(history), robot=None, robot_goal=None, destinations_px=scene.destinations_px,
+        homography=scene.homography, seconds_per_step=scene.seconds_per_step,
+    )
+
+
+#: the scaling grid (one factor varied at a time around N = 11, S = 100, H = 20)
+SCALING = {"N": (2, 5, 11, 25, 50, 100), "S": (10, 30, 100, 300, 1000), "H": (1, 2, 5, 10, 20, 50)}
+SCALING_QUICK = {"N": (2, 11), "S": (10, 100), "H": (1, 20)}
+
+
+def prediction_scaling(scene, config: Config, fit, repeats: int, *, quick: bool = False,
+                       grid: dict | None = None) -> list[dict]:
+    """Median time of one joint prediction (Algorithm 1, goals marginalised, mean grids) varying
+    N (agents), S (samples) and H (steps) one at a time around N = 11, S = 100, H = 20; the first
+    call of each shape (compilation) reported apart. Synthetic crowds (:func:`synthetic_crowd`)."""
+    import jax
+
+    from crowdgp.inference.features import crowd_features
+    from crowdgp.inference.ours_predictor import OursPredictor
+
+    grid = grid if grid is not None else (SCALING_QUICK if quick else SCALING)
+    base = {"N": 11, "S": 100, "H": 20}
+    rows = []
+    for factor, values in grid.items():
+        for v in values:
+            p = dict(base, **{factor: v})
+            pred = OursPredictor(fit, config.replace(num_samples=p["S"]))
+            crowd = synthetic_crowd(scene, p["N"])
+
+            def call(k):
+                _, o = pred.rollout(crowd, p["H"], jax.random.key(k))
+                jax.block_until_ready(o.samples)
+
+            t0 = time.perf_counter()
+            call(0)
+            first = time.perf_counter() - t0
+            times = [_timeit(lambda k=k: call(k), 1)[0] for k in range(1, 1 + max(3, repeats * 2))]
+            feats = crowd_features(crowd, config.grid_size, config.window_px, max_pairs=config.max_pairs)
+            rows.append({"factor": factor, "value": v, "N": p["N"], "S": p["S"], "H": p["H"],
+                         "padded_agents": int(feats.current.shape[0]), "median_s": float(np.median(times)),
+                         "min_s": float(np.min(times)), "max_s": float(np.max(times)),
+                         "first_call_s": first})
+    return rows
+
+
+def plot_scaling(rows: list[dict], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    factors = list(dict.fromkeys(r["factor"] for r in rows))
+    fig, axes = plt.subplots(1, len(factors), figsize=(4 * len(factors), 3.2), squeeze=False)
+    names = {"N": "agents N", "S": "samples S", "H": "horizon H (steps)"}
+    for ax, f in zip(axes[0], factors):
+        sel = [r for r in rows if r["factor"] == f]
+        x = [r["value"] for r in sel]
+        ax.errorbar(x, [1e3 * r["median_s"] for r in sel],
+                    yerr=[[1e3 * (r["median_s"] - r["min_s"]) for r in sel],
+                          [1e3 * (r["max_s"] - r["median_s"]) for r in sel]], marker="o", capsize=3)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(names.get(f, f))
+        ax.set_ylabel("ms per prediction")
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle("Algorithm 1: time per joint prediction (others fixed at N=11, S=100, H=20)")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
 
 
 def machine() -> dict:
@@ -156,15 +295,34 @@ def machine() -> dict:
     return {"cores": os.cpu_count(), "cpu": cpu, "platform": platform.platform()}
 
 
-def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int = 5, quick: bool = False) -> dict:
+def _bench_map_fit(ctx: dict) -> dict:
+    return bench_map_fit(ctx["scene"], ctx["config"], ctx["repeats"])
+
+
+def _bench_predict(ctx: dict) -> dict:
+    return bench_predict(ctx["scene"], ctx["config"], ctx["repeats"], ctx["fit"])
+
+
+def _bench_reproduce(ctx: dict) -> dict:
+    return bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"])
+
+
+#: the targets, in order: each takes the context ``{"scene", "config", "repeats", "quick", "fit"}``
+BENCHES = [_bench_map_fit, _bench_predict, _bench_reproduce]
+
+
+def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int = 5, quick: bool = False,
+                   benches=None, scaling: bool = True, scaling_grid: dict | None = None) -> dict:
     from crowdgp.inference.training import train
 
     out_dir = Path(out_dir)
-    results = [bench_map_fit(scene, config, repeats)]
-    fit = train(scene, config).fit
-    results.append(bench_predict(scene, config, repeats, fit))
+    ctx = {"scene": scene, "config": config, "repeats": repeats, "quick": quick,
+           "fit": train(scene, config).fit}
+    results = [bench(ctx) for bench in (BENCHES if benches is None else benches)]
+    scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick,
+                                    grid=scaling_grid) if scaling else []
     report = {"machine": machine(), "versions": package_versions(), "repeats": repeats,
-              "quick": quick, "results": results}
+              "quick": quick, "results": results, "prediction_scaling": scale_rows}
     write_text(out_dir / "benchmarks.json", json.dumps(report, indent=2) + "\n")
     lines = ["# Benchmarks", "", f"Machine: {report['machine']['cores']} cores, {report['machine']['cpu']}.",
              f"Repetitions: {repeats} (reference: fewer where slow). Medians after compilation.", "",
@@ -175,5 +333,33 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         ratio = "–" if r["ratio"] is None else f"{r['ratio']:.1f}x"
         lines.append(f"| {r['name']} | {r['crowdgp_median_s']:.4g} [{r['crowdgp_min_s']:.4g}, {r['crowdgp_max_s']:.4g}] "
                      f"| {r['reference'] or '–'} | {ref_med} | {ratio} | {r['target']} | {'yes' if r['met'] else 'no'} |")
+    for r in results:
+        extra = []
+        if "compile_s" in r:
+            extra.append(f"compile (first call) {r['compile_s']:.2f} s")
+        if r.get("peak_memory_mib") is not None:
+            extra.append(f"peak memory {r['peak_memory_mib']:.0f} MiB")
+        if r.get("stage_seconds"):
+            extra.append("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
+        if extra:
+            lines.append(f"\n- {r['name']}: " + "; ".join(extra))
+    if scale_rows:
+        write_text(out_dir / "prediction_scaling.csv", _scaling_csv(scale_rows))
+        plot_scaling(scale_rows, out_dir / "prediction_scaling.png")
+        lines += ["", "## Prediction time against N, S, H", "",
+                  "Algorithm 1 (goals marginalised, mean grids), synthetic crowds, one factor varied around "
+                  "N = 11, S = 100, H = 20. Agents are padded to the next power of two (at least 4).", "",
+                  "| varied | N | S | H | padded N | median ms [min, max] | first call (compile) s |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in scale_rows:
+            lines.append(f"| {r['factor']} | {r['N']} | {r['S']} | {r['H']} | {r['padded_agents']} | "
+                         f"{1e3 * r['median_s']:.3g} [{1e3 * r['min_s']:.3g}, {1e3 * r['max_s']:.3g}] | "
+                         f"{r['first_call_s']:.2f} |")
+        lines += ["", "![prediction scaling](prediction_scaling.png)"]
     write_text(out_dir / "benchmarks.md", "\n".join(lines) + "\n")
     return report
+
+
+def _scaling_csv(rows: list[dict]) -> str:
+    keys = list(rows[0])
+    return "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"

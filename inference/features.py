@@ -74,7 +74,7 @@ class CrowdFeatures(NamedTuple):
 def collapse_pairs(pair_grids: NDArray, pair_velocities: NDArray, pair_mask: NDArray,
                    max_pairs: int) -> CollapsedPairs:
     """Group each agent's identical pair grids: ``(N, P, D)``, ``(N, P, 2)``, ``(N, P)`` ->
-    :class:`CollapsedPairs` padded to ``U = pair_bucket(max distinct grids, max_pairs)``."""
+    :class:`CollapsedPairs` padded to ``U = group_bucket(max distinct grids, max_pairs)``."""
     n, _, d = pair_grids.shape
     agent, col = np.nonzero(pair_mask)
     # one sort for all agents: rows (agent, grid) are unique groups
@@ -95,7 +95,7 @@ def collapse_pairs(pair_grids: NDArray, pair_velocities: NDArray, pair_mask: NDA
     group_agent = uniq[:, 0].astype(np.int64)
     per_agent = np.bincount(group_agent, minlength=n)
     u_real = int(per_agent.max()) if len(uniq) else 0
-    u_pad = pair_bucket(u_real, max(max_pairs, u_real))
+    u_pad = group_bucket(u_real, max(max_pairs, u_real))
     slot = np.arange(len(uniq)) - np.concatenate([[0], np.cumsum(per_agent)])[group_agent]
     inputs = np.zeros((n, u_pad, d))
     mean_out = np.zeros((n, u_pad, 2))
@@ -114,6 +114,14 @@ def collapse_pairs(pair_grids: NDArray, pair_velocities: NDArray, pair_mask: NDA
 def pair_bucket(n: int, max_pairs: int) -> int:
     """Padded pair count: 16 or ``max_pairs`` (two shapes to compile for)."""
     return min(16, max_pairs) if n <= 16 else max_pairs
+
+
+def group_bucket(n: int, max_pairs: int) -> int:
+    """Padded number of distinct grids per agent: 32 or ``max_pairs``. One shape for nearly every
+    crowd (ETH, every 5th frame of the test part: at most 1-38 distinct grids per agent in a
+    crowd, above 32 in 4 crowds); each other shape is one more compilation of the simulator
+    (seconds), while a 32 x 32 factorisation costs microseconds."""
+    return min(32, max_pairs) if n <= 32 else max_pairs
 
 
 def bucket(n: int, minimum: int) -> int:

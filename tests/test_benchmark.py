@@ -1,0 +1,61 @@
+"""``crowdgp benchmark``: the report's form (never its numbers: timing decides no test)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from crowdgp.analysis import benchmark
+from crowdgp.inference.features import crowd_features
+
+from crowdgp.config import quick_config
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+KEYS = {"name", "crowdgp_median_s", "crowdgp_min_s", "crowdgp_max_s", "reference", "reference_median_s",
+        "ratio", "target", "met"}
+
+
+def test_predict_bench_and_scaling_report(eth_scene, tmp_path):
+    """The predict target on a real 11-agent crowd, a tiny scaling grid, and the files written."""
+    cfg = quick_config().replace(full_frame_stride=50)
+    report = benchmark.run_benchmarks(eth_scene, cfg, tmp_path, repeats=1, quick=True,
+                                      benches=[benchmark._bench_predict],
+                                      scaling_grid={"N": (2, 5), "H": (1, 3)})
+    (r,) = report["results"]
+    assert KEYS <= set(r) and r["name"] == "predict" and r["num_agents"] == 11
+    assert 0 < r["crowdgp_min_s"] <= r["crowdgp_median_s"] <= r["crowdgp_max_s"]
+    assert r["ratio"] == pytest.approx(r["reference_median_s"] / r["crowdgp_median_s"])
+    assert r["compile_s"] > 0 and isinstance(r["met"], bool)
+    rows = report["prediction_scaling"]
+    assert [(x["factor"], x["value"]) for x in rows] == [("N", 2), ("N", 5), ("H", 1), ("H", 3)]
+    assert [x["padded_agents"] for x in rows] == [4, 8, 16, 16]
+    on_disk = json.loads((tmp_path / "benchmarks.json").read_text())
+    assert on_disk["results"][0]["name"] == "predict" and len(on_disk["prediction_scaling"]) == 4
+    md = (tmp_path / "benchmarks.md").read_text()
+    assert "| predict |" in md and "Prediction time against N, S, H" in md
+    assert (tmp_path / "prediction_scaling.png").read_bytes()[:8] == PNG_MAGIC
+    assert (tmp_path / "prediction_scaling.csv").read_text().splitlines()[0].startswith("factor,value,N,S,H")
+
+
+def test_synthetic_crowd_has_neighbours(eth_scene):
+    crowd = benchmark.synthetic_crowd(eth_scene, 25)
+    assert crowd.num_agents == 25 and crowd.history_px.shape == (25, 8, 2) and crowd.observed.all()
+    feats = crowd_features(crowd, 4, 80.0)
+    assert feats.current.shape[0] == 32
+    assert np.count_nonzero(feats.grid_now[:25].sum(1)) >= 20  # most agents see someone
+
+
+@pytest.mark.slow
+def test_benchmark_quick_cli(eth_dir, tmp_path):
+    """``crowdgp benchmark --quick`` end to end (MAP fit vs scikit-learn, predict, a quick reproduce
+    in a fresh process, the scaling grid)."""
+    from crowdgp.cli import main
+
+    assert main(["benchmark", "--quick", "--data", str(eth_dir), "--out", str(tmp_path), "--repeats", "1",
+                 "--set", "full_frame_stride=200"]) == 0
+    report = json.loads((tmp_path / "benchmarks.json").read_text())
+    names = [r["name"] for r in report["results"]]
+    assert names[:3] == ["map_fit", "predict", "reproduce"]
+    rep = report["results"][2]
+    assert rep["reference"] is None and rep["peak_memory_mib"] > 0 and rep["met"] is False
