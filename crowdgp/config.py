@@ -214,6 +214,7 @@ def quick_config() -> Config:
         nuts_chains=2,
         nuts_warmup=50,
         nuts_draws=50,
+        nuts_max_tree_depth=5,
         sample_frame_stride=1,
     )
 

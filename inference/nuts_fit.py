@@ -277,12 +277,13 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
     const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
     tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const})
+    wall = time.perf_counter() - t_all
     tree.attrs.update(
         inference="NUTS (numpyro), one sampler per GP", mean_function=config.mean_function, prior="weak",
+        wall_seconds=wall,
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
     )
-    wall = time.perf_counter() - t_all
     return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall)
 
 

@@ -27,6 +27,7 @@ collapsed forms stay identical); raise it if a Cholesky factorisation returns Na
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -37,7 +38,7 @@ from jax.scipy.linalg import cho_solve, solve_triangular
 from jax.typing import ArrayLike
 from numpy.typing import NDArray
 
-from crowdgp.models.kernels import se_ard_matrix
+from crowdgp.models.kernels import se_ard_gram, se_ard_matrix
 
 LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -122,16 +123,74 @@ def mvn_log_density(
 
     Returns:
         scalar; ``-inf`` instead of NaN when the factorisation fails.
+
+    Gradients (with respect to every argument but the mask) are analytic, GPML eq. 5.9:
+    ``d log p / d theta = 1/2 tr((alpha alpha^T - C^-1) dC/dtheta)`` with ``C = K + diag(noise)``,
+    evaluated once for all hyperparameters (:func:`_mvn_log_density_bwd`); reverse-mode through
+    the Cholesky factorisation cost ~3x more on the ETH training grids (measured in
+    ``tests/test_gp.py``, which also checks the two against each other).
     """
     x, y, mask = jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask)
-    cov = masked_cov(hyper, x, jnp.asarray(noise_var), mask, jitter)
-    r = jnp.where(mask, y - hyper.mean, 0.0)
+    return _mvn_log_density(hyper.sigma_f, hyper.lengthscale, hyper.mean, jnp.asarray(noise_var), x, y, mask,
+                            float(jitter))
+
+
+def mvn_log_density_autodiff(
+    hyper: Hyper, x: ArrayLike, y: ArrayLike, noise_var: ArrayLike, mask: ArrayLike, jitter: float
+) -> Array:
+    """:func:`mvn_log_density` with JAX's own reverse mode (the reference of the analytic gradient)."""
+    x, y, mask = jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask)
+    val, _ = _mvn_forward(hyper.sigma_f, hyper.lengthscale, hyper.mean, jnp.asarray(noise_var), x, y, mask, jitter)
+    return val
+
+
+def _mvn_forward(sigma_f, lengthscale, mean, noise_var, x, y, mask, jitter):
+    mm = mask[:, None] & mask[None, :]
+    k = jnp.where(mm, se_ard_gram(x, sigma_f, lengthscale), 0.0)
+    cov = k + jnp.diag(jnp.where(mask, noise_var + jitter, 1.0))
+    r = jnp.where(mask, y - mean, 0.0)
     chol = jnp.linalg.cholesky(cov)
     z = solve_triangular(chol, r, lower=True)
     n = jnp.sum(mask)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol)))  # padded diagonal entries are 1
     val = -0.5 * jnp.dot(z, z) - 0.5 * logdet - 0.5 * n * LOG_2PI
-    return jnp.where(jnp.isfinite(val), val, -jnp.inf)
+    return jnp.where(jnp.isfinite(val), val, -jnp.inf), (chol, k)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7,))
+def _mvn_log_density(sigma_f, lengthscale, mean, noise_var, x, y, mask, jitter):
+    return _mvn_forward(sigma_f, lengthscale, mean, noise_var, x, y, mask, jitter)[0]
+
+
+def _mvn_log_density_fwd(sigma_f, lengthscale, mean, noise_var, x, y, mask, jitter):
+    val, (chol, k) = _mvn_forward(sigma_f, lengthscale, mean, noise_var, x, y, mask, jitter)
+    return val, (sigma_f, lengthscale, mean, noise_var, x, y, mask, chol, k, val)
+
+
+def _mvn_log_density_bwd(jitter, res, g):
+    sigma_f, lengthscale, mean, noise_var, x, y, mask, chol, k, val = res
+    n = x.shape[0]
+    r = jnp.where(mask, y - mean, 0.0)
+    l_inv = solve_triangular(chol, jnp.eye(n, dtype=chol.dtype), lower=True)
+    alpha = l_inv.T @ (l_inv @ r)
+    w = jnp.outer(alpha, alpha) - l_inv.T @ l_inv  # d log p / dC = W / 2
+    wk = w * k  # k is zero off the mask
+    ok = jnp.isfinite(val)
+    scale = jnp.where(ok, g, 0.0)
+    # sum_ij wk_ij (x_id - x_jd)^2 and sum_j wk_ij (x_id - x_jd), through matrix products (wk symmetric)
+    row = jnp.sum(wk, axis=1)
+    wkx = wk @ x
+    d_sigma_f = jnp.sum(wk) / sigma_f
+    d_lengthscale = (row @ (x * x) - jnp.sum(x * wkx, axis=0)) / lengthscale**3
+    d_mean = jnp.sum(jnp.where(mask, alpha, 0.0))
+    d_noise = jnp.where(mask, 0.5 * jnp.diagonal(w), 0.0)
+    d_x = -(row[:, None] * x - wkx) / lengthscale**2
+    d_y = -jnp.where(mask, alpha, 0.0)
+    clean = lambda t: jnp.where(ok, scale * t, 0.0)  # noqa: E731  (no NaN cotangent from a failed factorisation)
+    return (clean(d_sigma_f), clean(d_lengthscale), clean(d_mean), clean(d_noise), clean(d_x), clean(d_y), None)
+
+
+_mvn_log_density.defvjp(_mvn_log_density_fwd, _mvn_log_density_bwd)
 
 
 def log_marginal_dense(hyper: Hyper, x: ArrayLike, y: ArrayLike, mask: ArrayLike, jitter: float) -> Array:

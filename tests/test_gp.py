@@ -272,9 +272,10 @@ def test_collapsed_conditioning_equals_raw_eth(eth_goal_data):
     data = collapse(x, y, size=len(np.unique(x, axis=0)) + 5)  # padded, as in the model
     noise = collapsed_noise(h, data)
     mu_c, var_c = posterior_predict(h, data.inputs, data.mean, noise, data.mask, x_star)
-    # the only difference is jitter (1e-8) entering as jitter instead of jitter/n_k
-    np.testing.assert_allclose(mu_c, mu_raw, rtol=1e-7, atol=1e-8)
-    np.testing.assert_allclose(var_c, var_raw, rtol=1e-6, atol=1e-8)
+    # the only difference is jitter (1e-8) entering as jitter instead of jitter/n_k; raw pairs with
+    # many duplicates are ill-conditioned, so that 1e-8 moves the mean by up to ~3e-7 (goal 3, 12 peds)
+    np.testing.assert_allclose(mu_c, mu_raw, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(var_c, var_raw, rtol=1e-6, atol=1e-6)
     # without jitter the identity is exact
     raw0 = posterior_predict(h, x, y, np.full(len(y), 1.2**2), ones, x_star, 0.0)
     col0 = posterior_predict(h, data.inputs, data.mean, noise, data.mask, x_star, 0.0)
@@ -393,3 +394,42 @@ def test_type2_ml_optimum_at_least_sklearns(eth_goal_data):
         warnings.simplefilter("ignore")  # ConvergenceWarning at the bounds of irrelevant cells
         gpr.fit(x, y)
     assert ours >= gpr.log_marginal_likelihood_value_ - 1e-3
+
+
+# --------------------------------------------------------------------------- analytic gradient
+
+
+def test_gram_kernel_equals_exact_differences():
+    from crowdgp.models.kernels import se_ard_gram, se_ard_matrix
+
+    rng = np.random.default_rng(11)
+    x = rng.integers(0, 5, size=(60, 16)).astype(float)
+    x[7] = x[3]  # a repeated grid
+    ls = rng.uniform(0.05, 50.0, size=16)
+    fast, exact = se_ard_gram(x, 1.7, ls), se_ard_matrix(x, x, 1.7, ls)
+    np.testing.assert_allclose(fast, exact, rtol=1e-12, atol=1e-300)
+    assert np.array_equal(fast, fast.T) and np.all(np.diag(fast) == 1.7**2) and fast[7, 3] == 1.7**2
+
+
+@pytest.mark.parametrize("n_real", [25, 40])
+def test_analytic_gradient_equals_reverse_mode(n_real):
+    """GPML eq. 5.9 in the custom VJP of mvn_log_density = JAX's reverse mode through Cholesky,
+    for every argument (hyperparameters, noise, inputs, targets), with padding."""
+    from crowdgp.models.gp import mvn_log_density, mvn_log_density_autodiff
+
+    rng = np.random.default_rng(n_real)
+    n, d = 40, 16
+    x = jnp.asarray(rng.integers(0, 3, size=(n, d)).astype(float))
+    y = jnp.asarray(rng.normal(size=n) * 3)
+    noise = jnp.asarray(rng.uniform(0.1, 2.0, size=n))
+    mask = jnp.asarray(np.arange(n) < n_real)
+
+    def f(fn):
+        return lambda sf, ls, m, nv, xx, yy: fn(Hyper(sf, ls, jnp.asarray(0.0), m), xx, yy, nv, mask, 1e-8)
+
+    args = (jnp.asarray(1.3), jnp.asarray(rng.uniform(0.3, 4.0, size=d)), jnp.asarray(0.4), noise, x, y)
+    assert f(mvn_log_density)(*args) == pytest.approx(float(f(mvn_log_density_autodiff)(*args)), rel=1e-13)
+    fast = jax.grad(f(mvn_log_density), argnums=tuple(range(6)))(*args)
+    ref = jax.grad(f(mvn_log_density_autodiff), argnums=tuple(range(6)))(*args)
+    for a, b in zip(fast, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11)

@@ -1,0 +1,151 @@
+"""The ``nuts`` entry of ``crowdgp benchmark`` (performance issue, target 2).
+
+Two measurements:
+
+1. **Effective samples per second, collapsed vs dense** (one GP, the same short run on both
+   sides, timed in this process): crowdgp's model (the exact collapsed marginal likelihood on
+   distinct grids, :class:`crowdgp.models.interaction.CollapsedGPMarginal`) against the plain
+   dense NumPyro GP a user would write: ``MultivariateNormal(mean, K(X, X) + sigma_n^2 I)`` over
+   every raw pair, same priors (:func:`crowdgp.models.interaction.sample_hyper`), same NUTS
+   settings and seed. The GP is the one with the most training pairs. ESS/s = the smallest
+   bulk ESS over the GP's parameters / wall time of ``MCMC.run`` (compilation included on both
+   sides, said so). Target: ratio >= 10.
+2. **The full run**: all ``2G`` GPs, ``config.nuts_chains x (nuts_warmup + nuts_draws)``; wall time
+   under 2 minutes with every R-hat <= 1.01 and every bulk ESS >= 400. Either sampled here
+   (``posterior=None``; tens of minutes) or read from a posterior file written by ``crowdgp fit
+   --inference nuts`` (its ``wall_seconds`` attribute is the sampling time of that one run).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def dense_gp_model(x, y, *, jitter: float = 1e-8) -> None:
+    """One GP on raw pairs ``x (n, D)``, ``y (n,)`` as a user would write it in NumPyro."""
+    import numpyro
+    import numpyro.distributions as dist
+
+    from crowdgp.models.interaction import sample_hyper
+    from crowdgp.models.kernels import se_ard_matrix
+
+    h = sample_hyper(1, x.shape[1], mean_function="constant", prior="weak", num_axes=1)
+    sf, ls, sn, mean = h.sigma_f[0, 0], h.lengthscale[0, 0], h.sigma_n[0, 0], h.mean[0, 0]
+    cov = se_ard_matrix(x, x, sf, ls) + (sn**2 + jitter) * jnp.eye(x.shape[0])
+    numpyro.sample("velocity", dist.MultivariateNormal(jnp.full(x.shape[0], mean), covariance_matrix=cov), obs=y)
+
+
+def _min_bulk_ess(samples: dict) -> float:
+    import arviz_stats
+    import xarray as xr
+
+    ds = xr.Dataset({k: (("chain", "draw") + tuple(f"{k}_d{i}" for i in range(v.ndim - 2)), np.asarray(v))
+                     for k, v in samples.items() if k in ("sigma_f", "sigma_n", "mean", "lengthscale")})
+    ess = arviz_stats.ess(ds, method="bulk")
+    return float(min(float(np.min(ess[k].values)) for k in ess.data_vars))
+
+
+def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200, num_samples: int = 200,
+                   seed: int = 0) -> dict:
+    """Collapsed vs dense NUTS on the GP with the most pairs (see the module docstring)."""
+    from numpyro.infer import MCMC, NUTS, init_to_median
+
+    from crowdgp.inference.map_fit import collapse_goal_data
+    from crowdgp.inference.nuts_fit import blas_one_thread, make_mcmc, trim_one
+    from crowdgp.models.features import pairs_by_goal, train_split
+
+    split = train_split(scene, config.num_train)
+    goal_data = pairs_by_goal(scene, config, split.train_ids)
+    g = int(np.argmax([len(p.velocities) for p in goal_data.pairs]))
+    a = 0
+    pairs = goal_data.pairs[g]
+    one = trim_one(collapse_goal_data(goal_data), g, a)
+    key = jax.random.key(seed)
+    out = {"goal": g, "axis": "x", "pairs": int(len(pairs.velocities)), "distinct": int(one.inputs.shape[2]),
+           "num_chains": num_chains, "num_warmup": num_warmup, "num_samples": num_samples}
+    with blas_one_thread():
+        mcmc = make_mcmc(mean_function="constant", jitter=config.jitter, num_chains=num_chains,
+                         num_warmup=num_warmup, num_samples=num_samples, target_accept=config.nuts_target_accept,
+                         max_tree_depth=config.nuts_max_tree_depth, chain_method="sequential", progress=False)
+        t0 = time.perf_counter()
+        mcmc.run(key, one)
+        out["collapsed_seconds"] = time.perf_counter() - t0
+        samples = {k: np.asarray(v)[..., 0, 0, :] if v.ndim > 4 else np.asarray(v)[..., 0, 0]
+                   for k, v in mcmc.get_samples(group_by_chain=True).items()}
+        out["collapsed_min_ess_bulk"] = _min_bulk_ess(samples)
+
+        model = functools.partial(dense_gp_model, jitter=config.jitter)
+        kernel = NUTS(model, target_accept_prob=config.nuts_target_accept, max_tree_depth=config.nuts_max_tree_depth,
+                      init_strategy=init_to_median(num_samples=15))
+        dense = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains,
+                     chain_method="sequential", progress_bar=False, jit_model_args=True)
+        x = jnp.asarray(pairs.grids, dtype=jnp.float64)
+        y = jnp.asarray(pairs.velocities[:, a], dtype=jnp.float64)
+        t0 = time.perf_counter()
+        dense.run(key, x, y)
+        out["dense_seconds"] = time.perf_counter() - t0
+        samples = {k: np.asarray(v)[..., 0, 0, :] if v.ndim > 4 else np.asarray(v)[..., 0, 0]
+                   for k, v in dense.get_samples(group_by_chain=True).items()}
+        out["dense_min_ess_bulk"] = _min_bulk_ess(samples)
+    out["collapsed_ess_per_s"] = out["collapsed_min_ess_bulk"] / out["collapsed_seconds"]
+    out["dense_ess_per_s"] = out["dense_min_ess_bulk"] / out["dense_seconds"]
+    out["ess_per_s_ratio"] = out["collapsed_ess_per_s"] / out["dense_ess_per_s"]
+    return out
+
+
+def full_run_summary(tree) -> dict:
+    """Wall time, worst R-hat, smallest bulk ESS and divergences of a full NUTS posterior."""
+    import arviz_stats
+
+    post = tree["posterior"].to_dataset()
+    names = [n for n in ("sigma_f", "sigma_n", "mean", "lengthscale") if n in post]
+    rhat = arviz_stats.rhat(post[names])
+    ess = arviz_stats.ess(post[names], method="bulk")
+    return {
+        "wall_seconds": float(tree.attrs.get("wall_seconds", float("nan"))),
+        "num_chains": int(post.sizes["chain"]), "num_draws": int(post.sizes["draw"]),
+        "num_warmup": int(tree.attrs.get("num_warmup", -1)),
+        "max_rhat": float(max(float(np.nanmax(rhat[n].values)) for n in names)),
+        "min_ess_bulk": float(min(float(np.nanmin(ess[n].values)) for n in names)),
+        "divergences": int(tree["sample_stats"]["diverging"].sum()),
+    }
+
+
+def bench_nuts(scene, config, *, quick: bool = False, posterior: str | Path | None = None) -> dict:
+    """The ``nuts`` result dict of ``benchmarks.json`` (keys of the performance issue)."""
+    from crowdgp.inference.nuts_fit import run_nuts_fit
+
+    short = dict(num_chains=2, num_warmup=20, num_samples=20) if quick else {}
+    ratio = ess_per_second(scene, config, **short)
+    if posterior is not None:
+        from crowdgp.posteriorfile import load_posterior
+
+        tree = load_posterior(posterior).tree
+        source = f"posterior file {posterior}"
+    else:
+        cfg = config.replace(nuts_chains=2, nuts_warmup=20, nuts_draws=20) if quick else config
+        tree = run_nuts_fit(scene, cfg, progress=False).posterior
+        source = "sampled in this run"
+    full = full_run_summary(tree)
+    met = (full["wall_seconds"] < 120 and full["max_rhat"] <= 1.01 and full["min_ess_bulk"] >= 400
+           and ratio["ess_per_s_ratio"] >= 10)
+    return {
+        "name": "nuts",
+        "crowdgp_median_s": full["wall_seconds"], "crowdgp_min_s": full["wall_seconds"],
+        "crowdgp_max_s": full["wall_seconds"],
+        "reference": "plain dense NumPyro GP (MultivariateNormal over every raw pair), one GP, short run: "
+                     "effective samples per second compared",
+        "reference_median_s": ratio["dense_seconds"],
+        "ratio": ratio["ess_per_s_ratio"],
+        "target": "all 2G GPs, 4 x (1000 + 1000): < 120 s, R-hat <= 1.01, ESS bulk >= 400; ESS/s >= 10x dense",
+        "met": bool(met),
+        "full_run": dict(full, source=source),
+        "ess_per_second": ratio,
+        "repetitions": 1,
+    }

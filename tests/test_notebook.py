@@ -1,0 +1,28 @@
+"""The reproducibility notebook (issue 5): jupytext percent source -> ipynb -> executed by nbclient
+on the tiny configuration; every cell runs and the table it builds recomputes from its files."""
+
+from pathlib import Path
+
+import pytest
+
+NOTEBOOK = Path(__file__).resolve().parent.parent / "reports" / "reproducibility.py"
+
+
+def test_notebook_runs_on_the_tiny_configuration(eth_dir, tmp_path, monkeypatch):
+    jupytext = pytest.importorskip("jupytext")
+    nbclient = pytest.importorskip("nbclient")
+    monkeypatch.setenv("CROWDGP_NOTEBOOK_QUICK", "1")
+    monkeypatch.setenv("CROWDGP_NOTEBOOK_OUT", str(tmp_path / "out"))
+    monkeypatch.setenv("CROWDGP_DATA", str(eth_dir))
+    nb = jupytext.read(NOTEBOOK)
+    assert sum(c.cell_type == "code" for c in nb.cells) >= 8
+    client = nbclient.NotebookClient(nb, timeout=900, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()
+    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "recomputed from predictions.csv.gz and samples.nc: identical" in outputs
+    for name in ("posterior.nc", "diagnostics/diagnostics.md", "forecast.png", "reproduction/table.csv",
+                 "reproduction/samples.nc"):
+        assert (tmp_path / "out" / name).is_file(), name
+    table = (tmp_path / "out" / "reproduction" / "table.csv").read_text()
+    assert "ours_nuts" in table and ",nll," in table and ",coverage_90," in table
