@@ -94,6 +94,15 @@ H=20 23.54/19.55 [+2.78,+5.18] (worse than CV from H=5). Coverage (50/90) at H=2
 The test part has therefore been seen once before this version was chosen: the second test run
 (``final_test`` with this version's defaults, ``reports/beyond/final_test.md``) is a second look
 at it, not an untouched hold-out; the choices above were made on the training folds only.
+
+The second test run (defaults: motion prior + GP x0.25; S = 32, full_frame_stride = 1; px,
+crowdgp / CV, paired 95%): ``paper`` below CV at every H in ADE and FDE with every interval below
+zero (H=2 ADE 3.35/4.00 [-0.86,-0.38], H=20 16.75/19.59 [-4.47,-1.45], FDE H=20 35.80/41.12
+[-9.15,-2.31]); ``full`` ADE below CV with the interval below zero up to H=10 (H=2 3.45/3.91
+[-0.54,-0.36], H=10 11.50/12.11 [-0.94,-0.23]), a tie at H=20 (19.57/19.55 [-0.70,+0.74]); FDE
+below up to H=5, H=10 [-1.06,+0.50], H=20 42.58/41.25 [-0.43,+3.21]. Coverage (50/90) at H=20:
+0.40/0.69 (paper), 0.32/0.64 (full) — calibrated on the folds, too narrow on the (harder) test
+part. Predicted-collision rate no higher than CV's at every H (H=20: 0.048 vs 0.056).
 """
 
 from __future__ import annotations
