@@ -18,6 +18,13 @@ frame, grid of each agent from the *simulated positions of the same sample* (``"
 their mean over samples (``"mean"``, the paper's line 8), ``y ~ N(mu, noise_scale^2 (var +
 sigma_n^2))``, ``v = u + R y``, ``z <- z + v``. All agents and samples in one ``vmap``; steps in a
 ``lax.scan``; jitted, padded shapes (agents to a power of two, pairs to ``goal_pairs``).
+That is the first attempt's rollout (``ResidualOptions(motion=False)``).
+
+The default rollout (:func:`simulate_motion`, ``opts.motion``): each agent's state of the motion
+prior (:mod:`crowdgp.models.residual_motion`) is drawn from the Kalman-filtered posterior of its
+last ``L`` observed positions (:func:`motion_features`) and propagated by the prior's dynamics,
+with the GP's mean at the same sample's heading-frame grid added to the velocity deviation,
+times ``opts.gp_gain``; antithetic normals.
 """
 
 from __future__ import annotations
