@@ -4,8 +4,8 @@ The objective is the NumPyro model's own log joint density (:mod:`crowdgp.models
 evaluated with ``numpyro.infer.util.log_density``: log marginal likelihood (eq. 4) plus log prior
 (zero with ``prior="flat"``, the paper's type-II ML). Each GP is optimised on its own (the joint
 objective is a sum of independent terms) over log-hyperparameters with scipy's L-BFGS-B on the
-jitted JAX value and gradient, within the config's bounds; ``map_restarts`` extra starts from
-jittered points, the best optimum kept. (``jax.scipy.optimize.minimize`` BFGS was seen to stop
+jitted JAX value and gradient, within the config's bounds; ``map_restarts`` extra starts (the
+first from unit scales, the others from jittered points), the best optimum kept. (``jax.scipy.optimize.minimize`` BFGS was seen to stop
 early on this problem; L-BFGS-B with bounds does not.)
 
 The MAP is the mode of the density over the natural parameters (sigma_f, lengthscales, sigma_n,
@@ -145,9 +145,14 @@ def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tu
         return val, np.asarray(grad, dtype=np.float64)
 
     u0 = _initial_point(data_one, num_cells, mf)
-    starts = [u0] + [
-        np.clip(u0 + rng.normal(0.0, 1.0, size=u0.shape), lo, hi) for _ in range(config.map_restarts)
-    ]
+    # restart 1 (if any) from unit scales, the default start of scikit-learn's kernels (sigma_f =
+    # sigma_n = 1 px/step, lengthscales 2): the other basin that the data-scaled start can miss
+    # (performance issue: on 2 of 8 ETH GPs scikit-learn's optimum was 0.05-0.08 nats higher);
+    # the rest from the data-scaled start jittered by N(0, 1) in log space
+    unit = u0.copy()
+    unit[0], unit[num_cells + 1] = 0.0, 0.0
+    jittered = [np.clip(u0 + rng.normal(0.0, 1.0, size=u0.shape), lo, hi) for _ in range(config.map_restarts)]
+    starts = [u0] + ([np.clip(unit, lo, hi)] + jittered[1:] if config.map_restarts else [])
     best = None
     for start in starts:
         res = scipy.optimize.minimize(
