@@ -117,14 +117,13 @@ def crowd_of_size(scene, config: Config, size: int):
     from crowdgp.analysis.scenarios import select_scenarios
     from crowdgp.inference.crowd import observe_crowd
 
+    both = scene.present[1:] & scene.present[:-1]  # observed at t and the step before (fi >= 1)
     for sc in select_scenarios(scene, config):
+        cols = np.asarray([scene.ped_index(int(p)) for p in sc.ped_ids])
         for f in sc.frames(scene):
-            if int(f) == int(scene.frames[0]):
-                continue
-            c = observe_crowd(scene, int(f), universe=sc.ped_ids)
-            if c.num_agents == size:
-                return c
-    both = scene.present[1:] & scene.present[:-1]  # observed at t and the step before
+            fi = scene.frame_index(int(f))
+            if fi >= 1 and both[fi - 1, cols].sum() == size:
+                return observe_crowd(scene, int(f), universe=sc.ped_ids)
     hits = np.flatnonzero(both.sum(axis=1) == size) + 1
     if hits.size:
         return observe_crowd(scene, int(scene.frames[hits[0]]))

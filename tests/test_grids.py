@@ -27,6 +27,7 @@ from crowdgp.models.grids import (
     cell_of,
     frame_grids,
     frame_grids_numpy,
+    mean_frame_grids,
     occupancy_grid,
     scene_grids,
 )
@@ -252,6 +253,33 @@ def test_jax_numpy_and_reference_agree(frame):
     ref = np.array([reference_grid(pos, present, i) if present[i] else [0.0] * (M * M)
                     for i in range(K_HYP)])
     np.testing.assert_array_equal(n, ref)
+
+
+@settings(max_examples=60, deadline=None)
+@given(FRAME)
+def test_one_hot_contraction_equals_the_per_agent_scatter(frame):
+    """frame_grids (one-hot contraction) = occupancy_grid (scatter-add) for every agent."""
+    pos, present, nan_absent = frame
+    pos = np.asarray(pos, np.float64)
+    present = np.asarray(present, bool)
+    if nan_absent:
+        pos[~present] = np.nan
+    grids = np.asarray(frame_grids(pos, present, M, W))
+    for i in range(K_HYP):
+        others = present & (np.arange(K_HYP) != i)
+        want = np.asarray(occupancy_grid(pos[i], pos, others, M, W)) if present[i] else np.zeros(M * M)
+        np.testing.assert_array_equal(grids[i], want)
+
+
+def test_mean_grid_over_samples_is_the_mean_of_the_per_sample_grids():
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0, 120, size=(37, 9, 2))
+    pos[:, 4:6] = np.round(pos[:, 4:6] / (W / M)) * (W / M)  # some on cell boundaries
+    present = np.arange(9) != 7
+    per_sample = np.stack([np.asarray(frame_grids(p, present, M, W)) for p in pos])
+    mean = np.asarray(mean_frame_grids(pos, present, M, W))
+    assert mean.shape == (9, M * M) and per_sample.sum() > 0
+    np.testing.assert_array_equal(mean, per_sample.mean(axis=0))
 
 
 def test_numpy_batches_frames_like_scene_grids():

@@ -334,3 +334,36 @@ def test_predictor_and_predict_api(crowd_scene):
     # samples of every mode start from z_t + one velocity step of a few px (not, e.g., from 0)
     step1 = fc.samples_px[:, 0] - crowd.current_px[None]
     assert np.all(np.linalg.norm(step1, axis=-1) < 60.0)
+
+
+def test_collapsed_pairs_group_each_agents_identical_grids(crowd_scene):
+    """crowd_features' collapsed pairs: per agent, gp.collapse of its own raw pairs (same groups,
+    means, counts, within sums of squares), padding inert."""
+    feats = crowd_features(observe_crowd(crowd_scene, int(crowd_scene.frames[6])), M, W)
+    own = feats.own
+    assert own.inputs.shape[:2] == own.mask.shape and own.mean.shape == own.mask.shape + (2,)
+    for i in range(feats.current.shape[0]):
+        keep = feats.pair_mask[i]
+        assert own.counts[i].sum() == keep.sum() and not own.counts[i][~own.mask[i]].any()
+        if not keep.any():
+            continue
+        for a in range(2):
+            ref = collapse(feats.pair_grids[i][keep], feats.pair_velocities[i][keep, a])
+            k = int(np.sum(ref.mask))
+            assert k == own.mask[i].sum()
+            np.testing.assert_array_equal(own.inputs[i, :k], np.asarray(ref.inputs)[:k])
+            np.testing.assert_allclose(own.mean[i, :k, a], np.asarray(ref.mean)[:k], rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(own.counts[i, :k], np.asarray(ref.counts)[:k])
+            np.testing.assert_allclose(own.within_ss[i, :k, a], np.asarray(ref.within_ss)[:k], rtol=1e-9, atol=1e-9)
+
+
+def test_raw_and_collapsed_pairs_give_the_same_rollout(crowd_scene):
+    """The simulator on the raw pairs (own=None) and on the collapsed ones: the same numbers."""
+    feats = features(observe_crowd(crowd_scene, int(crowd_scene.frames[6])))
+    hyper = hand_hyper(2)
+    kw = dict(horizon=H, num_samples=S, grid_mode="mean", grid_size=M, window_px=W, jitter=JITTER)
+    a = simulate(hyper, feats, jax.random.key(2), **kw)
+    b = simulate(hyper, feats._replace(own=None), jax.random.key(2), **kw)
+    np.testing.assert_allclose(np.asarray(a.goal_posterior), np.asarray(b.goal_posterior), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(a.samples), np.asarray(b.samples), rtol=0, atol=1e-8)
+    np.testing.assert_array_equal(np.asarray(a.goals), np.asarray(b.goals))
