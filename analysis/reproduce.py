@@ -22,7 +22,7 @@ from crowdgp.config import Config
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene
 
-DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force")
+DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force", "crowdgp")
 
 
 class Stages:
@@ -113,7 +113,7 @@ def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
     return paths
 
 
-SAMPLED_METHODS = ("ours", "ours_nuts")
+SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp")
 
 
 def _fit_stage(scene, config, out: Path, cache, stages):
