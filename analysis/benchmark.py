@@ -259,6 +259,7 @@ def plot_scaling(rows: list[dict], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     factors = list(dict.fromkeys(r["factor"] for r in rows))
     fig, axes = plt.subplots(1, len(factors), figsize=(4 * len(factors), 3.2), squeeze=False)
@@ -271,6 +272,11 @@ def plot_scaling(rows: list[dict], path: Path) -> Path:
                           [1e3 * (r["max_s"] - r["median_s"]) for r in sel]], marker="o", capsize=3)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.set_xticks(x)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(names.get(f, f))
         ax.set_ylabel("ms per prediction")
         ax.grid(True, which="both", alpha=0.3)
@@ -348,7 +354,7 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         lines += ["", "## Prediction time against N, S, H", "",
                   "Algorithm 1 (goals marginalised, mean grids), synthetic crowds, one factor varied around "
                   "N = 11, S = 100, H = 20. Agents are padded to the next power of two (at least 4).", "",
-                  "| varied | N | S | H | padded N | median ms [min, max] | first call (compile) s |",
+                  "| varied | N | S | H | padded N | median ms [min, max] | first call s (compiles a new shape) |",
                   "|---|---|---|---|---|---|---|"]
         for r in scale_rows:
             lines.append(f"| {r['factor']} | {r['N']} | {r['S']} | {r['H']} | {r['padded_agents']} | "
