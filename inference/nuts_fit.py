@@ -289,15 +289,19 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
 
 def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None, num_warmup: int | None = None,
                  num_samples: int | None = None, target_accept: float | None = None, seed: int | None = None,
-                 chain_method: str = "sequential", progress: bool = True, trim: bool = True) -> NutsFit:
+                 chain_method: str = "sequential", progress: bool = True, trim: bool | None = None) -> NutsFit:
     """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`.
 
     Sampler settings default to the config's ``nuts_*`` fields (4 chains x (1000 + 1000), target
-    acceptance 0.8, seed 0); an explicit argument overrides its field.
+    acceptance 0.8, seed 0); an explicit argument overrides its field. ``trim=None``: trim each
+    GP to its own grids when a chain has at least 200 iterations (cheaper gradients pay for the
+    extra compilations), else one compilation for all GPs (smoke runs).
     """
     from crowdgp.models.features import pairs_by_goal, train_split
 
     pick = lambda value, default: default if value is None else value  # noqa: E731
+    if trim is None:
+        trim = pick(num_warmup, config.nuts_warmup) + pick(num_samples, config.nuts_draws) >= 200
     split = train_split(scene, config.num_train)
     goal_data = pairs_by_goal(scene, config, split.train_ids)
     return fit_nuts(goal_data, config, key=jax.random.key(pick(seed, config.nuts_seed)),

@@ -217,24 +217,28 @@ def test_each_sample_uses_its_own_draw(eth_scene, eth_point_fit):
     assert spread_odd > 5 * spread_even
 
 
-@pytest.mark.slow  # ~1.5-2.5 min on the shared 2-core CPU: eight NumPyro MCMC runs (compilation)
-def test_nuts_smoke_on_eth_and_report(eth_scene, tmp_path):
-    from crowdgp.analysis.diagnostics import diagnostics_report
-    from crowdgp.inference.nuts_fit import run_nuts_fit
+def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
+    """``crowdgp fit --inference nuts`` with tiny counts: the posterior file loads back, the
+    diagnostics report renders and says, in words, what 20 draws of one chain cannot show."""
+    from crowdgp.cli import main
+    from crowdgp.posteriorfile import load_posterior
 
-    nf = run_nuts_fit(eth_scene, Config(), num_chains=1, num_warmup=20, num_samples=20, seed=0,
-                      progress=False, trim=False)
-    post = nf.posterior["posterior"]
-    assert post.sizes["goal"] == eth_scene.num_goals and post.sizes["cell"] == 16
+    out = tmp_path / "posterior.nc"
+    rc = main(["fit", "--inference", "nuts", "--data", str(eth_dir), "--out", str(out), "--reports",
+               str(tmp_path), "--quick", "--chains", "1", "--warmup", "20", "--draws", "20", "--no-progress"])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "posterior written to" in printed and "WARNING" in printed
+    loaded = load_posterior(out)
+    post = loaded.tree["posterior"]
+    assert post.sizes["goal"] == 4 and post.sizes["cell"] == 16 and post.sizes["chain"] == 1
+    assert post.sizes["draw"] == 20 and loaded.config.nuts_draws == 20
     assert np.all(np.isfinite(post["sigma_n"].values)) and np.all(post["sigma_n"].values > 0)
-    assert nf.seconds.shape == (eth_scene.num_goals, 2) and nf.wall_seconds > 0
-    rep = diagnostics_report(nf.posterior, tmp_path / "diag")
-    text = rep.markdown.read_text()
-    assert rep.markdown.is_file() and "| parameter |" in text and "r_hat" in text
-    assert len(rep.figures) == 4 and all(f.is_file() and f.suffix == ".png" and f.stat().st_size > 0 for f in rep.figures)
-    # 20 draws of one chain: ESS far below 400 must be said, in words
-    assert any("ess bulk is below 400" in w for w in rep.warnings)
-    assert any("only one chain" in w for w in rep.warnings)
-    assert "WARNING" in text
+    assert float(loaded.tree.attrs["wall_seconds"]) > 0
+    text = (tmp_path / "diagnostics" / "diagnostics.md").read_text()
+    assert "| parameter |" in text and "r_hat" in text and "WARNING" in text
+    assert "ess bulk is below 400" in text and "only one chain" in text
+    for name in ("trace_scalars.png", "trace_sigma_n.png", "prior_check.png"):
+        f = tmp_path / "diagnostics" / name
+        assert f.is_file() and f.stat().st_size > 0, name
     # the median fit is usable as a MAP-shaped model
-    assert median_fit(nf.posterior).hyper.lengthscale.shape == (eth_scene.num_goals, 2, 16)
+    assert median_fit(loaded.tree).hyper.lengthscale.shape == (4, 2, 16)
