@@ -212,7 +212,9 @@ def check_preprocessing(scene, config: Config, trk: dict) -> None:
 
     goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
     lengths = np.array([len(trk[int(p)][1]) for p in scene.ped_ids])
-    assert np.all((goals == -1) == (lengths < 2))
+    # no goal: a single observation, or a track that never moves (no heading at all)
+    still = np.array([bool(np.all(scene.track(int(p)).px == scene.track(int(p)).px[0])) for p in scene.ped_ids])
+    assert np.all((goals == -1) == ((lengths < 2) | still))
     assert np.all(goals < scene.num_goals)
 
     for num_train in (1, scene.num_peds - 1, scene.num_peds):
@@ -509,7 +511,8 @@ def test_destinations_outside_the_scene_repeated_or_far(data, dest, draw):
         assert not isinstance(result, DataError), result
         np.testing.assert_array_equal(result.destinations_world, dest)
         goals = true_goals(result, result.ped_ids, 5)
-        assert np.all((goals >= 0) & (goals < len(dest)))
+        still = np.array([bool(np.all(result.track(int(p)).px == result.track(int(p)).px[0])) for p in result.ped_ids])
+        assert np.all(((goals >= 0) | still) & (goals < len(dest)))
 
 
 @given(st.integers(150, 200), st.floats(0.5, 30.0), st.integers(0, 2**31 - 1))
