@@ -312,17 +312,25 @@ def _bench_reproduce(ctx: dict) -> dict:
     return bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"])
 
 
-#: the targets, in order: each takes the context ``{"scene", "config", "repeats", "quick", "fit"}``
-BENCHES = [_bench_map_fit, _bench_predict, _bench_reproduce]
+def _bench_nuts(ctx: dict) -> dict:
+    from crowdgp.analysis.benchmark_nuts import bench_nuts
+
+    return bench_nuts(ctx["scene"], ctx["config"], quick=ctx["quick"], posterior=ctx.get("nuts_posterior"))
+
+
+#: the targets, in order: each takes the context ``{"scene", "config", "repeats", "quick", "fit",
+#: "nuts_posterior"}``
+BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_reproduce]
 
 
 def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int = 5, quick: bool = False,
-                   benches=None, scaling: bool = True, scaling_grid: dict | None = None) -> dict:
+                   benches=None, scaling: bool = True, scaling_grid: dict | None = None,
+                   nuts_posterior: str | Path | None = None) -> dict:
     from crowdgp.inference.training import train
 
     out_dir = Path(out_dir)
     ctx = {"scene": scene, "config": config, "repeats": repeats, "quick": quick,
-           "fit": train(scene, config).fit}
+           "fit": train(scene, config).fit, "nuts_posterior": nuts_posterior}
     results = [bench(ctx) for bench in (BENCHES if benches is None else benches)]
     scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick,
                                     grid=scaling_grid) if scaling else []
@@ -340,6 +348,14 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                      f"| {r['reference'] or '–'} | {ref_med} | {ratio} | {r['target']} | {'yes' if r['met'] else 'no'} |")
     for r in results:
         extra = []
+        if r["name"] == "nuts":
+            e, f = r["ess_per_second"], r["full_run"]
+            extra.append(f"full run ({f['source']}): {f['num_chains']} x ({f['num_warmup']} + {f['num_draws']}), "
+                         f"{f['wall_seconds']:.0f} s, max R-hat {f['max_rhat']:.4f}, min ESS bulk {f['min_ess_bulk']:.0f}, "
+                         f"{f['divergences']} divergences")
+            extra.append(f"ESS/s on goal {e['goal']} x ({e['pairs']} pairs, {e['distinct']} distinct grids; "
+                         f"{e['num_chains']} x ({e['num_warmup']} + {e['num_samples']}), compilation included): "
+                         f"collapsed {e['collapsed_ess_per_s']:.2f}, dense {e['dense_ess_per_s']:.3f}")
         if "compile_s" in r:
             extra.append(f"compile (first call) {r['compile_s']:.2f} s")
         if r.get("peak_memory_mib") is not None:

@@ -230,6 +230,12 @@ def _reproduce_args(p):
 def _benchmark_args(p):
     _add_common(p)
     p.add_argument("--out", metavar="DIR", default=str(REPORTS / "benchmarks"), help="output folder")
+    p.add_argument("--nuts-posterior", metavar="FILE", help="full NUTS run of `crowdgp fit --inference nuts` "
+                                                          "whose sampling time and diagnostics the nuts target reads "
+                                                          "(default: sample it now, tens of minutes)")
+    p.add_argument("--only", nargs="+", choices=("map_fit", "nuts", "predict", "reproduce"),
+                   help="run only these targets (default: all)")
+    p.add_argument("--no-scaling", action="store_true", help="skip the prediction scaling study")
     p.add_argument("--repeats", type=int, default=5)
 
 

@@ -80,7 +80,11 @@ def cmd_benchmark(args) -> int:
     config = _load_config(args)
     scene = _scene(args, config)
     repeats = 2 if args.quick else args.repeats
-    report = run_benchmarks(scene, config, args.out, repeats=repeats, quick=args.quick)
+    from crowdgp.analysis.benchmark import BENCHES
+
+    benches = None if not args.only else [b for b in BENCHES if b.__name__.removeprefix("_bench_") in args.only]
+    report = run_benchmarks(scene, config, args.out, repeats=repeats, quick=args.quick,
+                            nuts_posterior=args.nuts_posterior, benches=benches, scaling=not args.no_scaling)
     for r in report["results"]:
         ratio = "" if r["ratio"] is None else f", {r['ratio']:.1f}x vs reference"
         print(f"{r['name']}: {r['crowdgp_median_s']:.4g} s median{ratio}; target {r['target']}: "

@@ -56,6 +56,23 @@ def test_benchmark_quick_cli(eth_dir, tmp_path):
                  "--set", "full_frame_stride=200"]) == 0
     report = json.loads((tmp_path / "benchmarks.json").read_text())
     names = [r["name"] for r in report["results"]]
-    assert names[:3] == ["map_fit", "predict", "reproduce"]
-    rep = report["results"][2]
+    assert names == ["map_fit", "nuts", "predict", "reproduce"]
+    nuts = report["results"][1]
+    assert nuts["ratio"] > 0 and nuts["full_run"]["num_chains"] == 2 and nuts["met"] is False
+    rep = report["results"][3]
     assert rep["reference"] is None and rep["peak_memory_mib"] > 0 and rep["met"] is False
+
+
+def test_benchmark_cli_smoke_one_target(eth_dir, tmp_path):
+    """``crowdgp benchmark --quick --only predict --no-scaling``: the command, its files and keys."""
+    from crowdgp.cli import main
+
+    assert main(["benchmark", "--quick", "--data", str(eth_dir), "--out", str(tmp_path), "--repeats", "1",
+                 "--only", "predict", "--no-scaling"]) == 0
+    report = json.loads((tmp_path / "benchmarks.json").read_text())
+    (r,) = report["results"]
+    assert r["name"] == "predict" and r["reference_median_s"] > r["crowdgp_median_s"] > 0
+    for key in ("crowdgp_median_s", "crowdgp_min_s", "crowdgp_max_s", "reference", "reference_median_s",
+                "ratio", "target", "met"):
+        assert key in r, key
+    assert "| predict |" in (tmp_path / "benchmarks.md").read_text()
