@@ -29,7 +29,7 @@ _HYPER = ("sigma_f", "lengthscale", "sigma_n", "mean")
 _DATA = ("inputs", "mean", "counts", "within_ss", "mask")
 
 
-def _content_hash(ds: xr.Dataset) -> str:
+def content_hash(ds: xr.Dataset) -> str:
     """SHA-256 over every stored array (data variables and coordinates, e.g. the destinations)
     and every attribute but the checksum itself (e.g. the config)."""
     digest = hashlib.sha256()
@@ -84,7 +84,7 @@ def to_dataset(fit: InteractionFit, config: Config, data_hash: str, destinations
         code_version=prov["code_version"],
         packages=json.dumps(prov["packages"], sort_keys=True),
     )
-    ds.attrs["content_sha256"] = _content_hash(ds)
+    ds.attrs["content_sha256"] = content_hash(ds)
     return ds
 
 
@@ -203,7 +203,7 @@ def load_model(path: str | Path) -> LoadedModel:
             f"{path}: model format version {version}, this crowdgp reads version {FORMAT_VERSION}; refit it"
         )
     stored = ds.attrs.get("content_sha256")
-    if stored != _content_hash(ds):
+    if stored != content_hash(ds):
         raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
     try:
         config = Config.from_json(ds.attrs["config"])

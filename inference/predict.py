@@ -133,8 +133,48 @@ def forecast_dataset(fc: CrowdForecast, provenance: dict) -> xr.Dataset:
     return ds
 
 
+FORECAST_FORMAT = "crowdgp-forecast"
+FORECAST_VERSION = 1
+_FORECAST_VARS = ("samples_px", "samples_m", "mean_px", "mean_m", "goal_posterior", "used_prior", "is_robot")
+
+
 def save_forecast(path, fc: CrowdForecast, provenance: dict):
+    """Write the forecast atomically with its format, version and content checksum."""
+    from crowdgp.modelfile import content_hash
+
     ds = forecast_dataset(fc, provenance)
+    ds.attrs.update(format=FORECAST_FORMAT, format_version=FORECAST_VERSION)
+    ds.attrs["content_sha256"] = content_hash(ds)
     with atomic_path(path) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
     return path
+
+
+def load_forecast(path) -> xr.Dataset:
+    """Read a forecast file back; a clear :class:`~crowdgp.errors.ModelFileError` if it is not a
+    whole, unmodified crowdgp forecast of this format version."""
+    from pathlib import Path
+
+    from crowdgp.errors import ModelFileError
+    from crowdgp.modelfile import content_hash
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: forecast file does not exist")
+    try:
+        with xr.open_dataset(path, engine="h5netcdf") as handle:
+            ds = handle.load()
+    except (OSError, ValueError) as err:
+        raise ModelFileError(f"{path}: not a readable netCDF forecast ({err})") from err
+    if ds.attrs.get("format") != FORECAST_FORMAT:
+        raise ModelFileError(f"{path}: not a crowdgp forecast (format={ds.attrs.get('format')!r})")
+    version = ds.attrs.get("format_version")
+    version = version.item() if isinstance(version, np.generic) else version
+    if not isinstance(version, int) or version != FORECAST_VERSION:
+        raise ModelFileError(f"{path}: forecast format version {version!r}, this crowdgp reads {FORECAST_VERSION}")
+    missing = [v for v in _FORECAST_VARS if v not in ds.data_vars]
+    if missing:
+        raise ModelFileError(f"{path}: missing variables {missing}")
+    if ds.attrs.get("content_sha256") != content_hash(ds):
+        raise ModelFileError(f"{path}: content checksum mismatch (the file was modified or damaged)")
+    return ds

@@ -15,7 +15,7 @@ from crowdgp.models.features import GoalData, Pairs
 
 from crowdgp.config import Config
 from crowdgp.errors import ModelFileError
-from crowdgp.modelfile import FORMAT_VERSION, KIND, _content_hash, load_model, save_model
+from crowdgp.modelfile import FORMAT_VERSION, KIND, content_hash, load_model, save_model
 
 DATA_HASH = "ab" * 32
 DEST = np.array([[12.5, 300.25], [600.0, 1.0 / 3.0]])
@@ -184,7 +184,7 @@ def test_invalid_config_attribute(model_path, tmp_path):
     with xr.open_dataset(model_path, engine="h5netcdf") as handle:
         ds = handle.load()
     ds.attrs["config"] = '{"grid_size": 0}'
-    ds.attrs["content_sha256"] = _content_hash(ds)
+    ds.attrs["content_sha256"] = content_hash(ds)
     out = tmp_path / "bad_config.nc"
     ds.to_netcdf(out, engine="h5netcdf")
     msg = _load_error(out)
@@ -233,7 +233,7 @@ def _rewrite(model_path, tmp_path, edit) -> str:
     with xr.open_dataset(model_path, engine="h5netcdf") as handle:
         ds = handle.load()
     ds = edit(ds)
-    ds.attrs["content_sha256"] = _content_hash(ds)
+    ds.attrs["content_sha256"] = content_hash(ds)
     out = tmp_path / "edited.nc"
     ds.to_netcdf(out, engine="h5netcdf")
     return _load_error(out)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import xarray as xr
 from crowdgp.analysis.figures import plot_forecast, plot_learned_behaviour
-from crowdgp.inference.predict import CrowdForecast, predict, save_forecast
+from crowdgp.inference.predict import CrowdForecast, load_forecast, predict, save_forecast
 from crowdgp.inference.training import train
 
 from crowdgp.config import Config
@@ -97,6 +97,33 @@ def test_save_forecast_netcdf_reads_back(forecast, eth_scene, config, tmp_path):
     assert ds.attrs["prediction_frame"] == FRAME
     assert ds.attrs["data_sha256"] == eth_scene.data_hash
     assert Config.from_json(ds.attrs["config"]) == config
+    back = load_forecast(path)
+    np.testing.assert_array_equal(back["samples_px"].values, forecast.samples_px)
+
+
+def test_damaged_or_foreign_forecast_files_are_refused(forecast, eth_scene, config, tmp_path):
+    from crowdgp.errors import ModelFileError
+
+    path = save_forecast(tmp_path / "p.nc", forecast, stamp(config, eth_scene.data_hash))
+    data = path.read_bytes()
+    cut = tmp_path / "cut.nc"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelFileError, match="cut.nc"):
+        load_forecast(cut)
+    with xr.open_dataset(path, engine="h5netcdf") as ds:
+        ds = ds.load()
+    tampered = ds.copy(deep=True)
+    tampered["samples_px"].values[0, 0, 0, 0] += 1.0
+    tampered.to_netcdf(tmp_path / "tampered.nc", engine="h5netcdf")
+    with pytest.raises(ModelFileError, match="checksum"):
+        load_forecast(tmp_path / "tampered.nc")
+    newer = ds.copy()
+    newer.attrs["format_version"] = 2
+    newer.to_netcdf(tmp_path / "newer.nc", engine="h5netcdf")
+    with pytest.raises(ModelFileError, match="format version 2,"):
+        load_forecast(tmp_path / "newer.nc")
+    with pytest.raises(ModelFileError, match="does not exist"):
+        load_forecast(tmp_path / "missing.nc")
 
 
 def _is_png(path, min_bytes=2000):
