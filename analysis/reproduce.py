@@ -142,10 +142,10 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     from crowdgp.analysis.diagnostics import diagnostics_report
     from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
     from crowdgp.analysis.prior_check import run_prior_check
-    from crowdgp.analysis.stage_cache import sha256_path
     from crowdgp.errors import ModelFileError
     from crowdgp.inference.nuts_fit import run_nuts_fit
     from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.scene import sha256_file
 
     target = out / "posterior.nc"
     if posterior is not None:
@@ -173,7 +173,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     write_text(out / "hyperparameters_map_vs_nuts.csv", map_vs_posterior_csv(rows))
     write_text(out / "hyperparameters_map_vs_nuts.md", "# Hyperparameters: MAP vs NUTS posterior\n\n"
                + map_vs_posterior_markdown(rows) + "\n")
-    info = {"posterior_sha256": sha256_path(target), "sampler": dict(loaded.tree.attrs.items()),
+    info = {"posterior_sha256": sha256_file(target), "sampler": dict(loaded.tree.attrs.items()),
             "diagnostic_warnings": report.warnings, "config_of_posterior": loaded.config.to_dict()}
     info["sampler"] = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in info["sampler"].items()
                        if k in ("num_chains", "num_warmup", "num_samples", "target_accept", "max_tree_depth",

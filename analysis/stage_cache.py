@@ -22,16 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from crowdgp.atomic import write_text
+from crowdgp.scene import sha256_file
 
 MANIFEST_DIR = ".stages"
-
-
-def sha256_path(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 @functools.lru_cache(maxsize=1)
@@ -89,13 +82,13 @@ class StageCache:
             return None
         for rel, digest in manifest.get("outputs", {}).items():
             f = self.out / rel
-            if not f.is_file() or sha256_path(f) != digest:
+            if not f.is_file() or sha256_file(f) != digest:
                 return None
         self.reused.append(stage)
         return manifest.get("payload", {})
 
     def store(self, stage: str, key: str, outputs: list[Path], payload: dict | None = None) -> None:
         """Record a finished stage (after its outputs are written)."""
-        rels = {str(Path(o).resolve().relative_to(self.out.resolve())): sha256_path(Path(o)) for o in outputs}
+        rels = {str(Path(o).resolve().relative_to(self.out.resolve())): sha256_file(Path(o)) for o in outputs}
         manifest = {"stage": stage, "key": key, "outputs": rels, "payload": payload or {}}
         write_text(self._manifest(stage), json.dumps(manifest, indent=1, sort_keys=True) + "\n")
