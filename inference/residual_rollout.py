@@ -46,8 +46,9 @@ from crowdgp.inference.residual_motion_fit import frame_of_history
 from crowdgp.models.residual_model import (
     DTCPredictor,
     ResidualOptions,
-    agent_input,
     assemble_input,
+    dtc_mean,
+    dtc_predict,
     dtc_predict_one,
     heading,
     heading_grid,
@@ -151,17 +152,19 @@ def goal_posterior(pred: DTCPredictor, feats: ResidualFeatures, opts: ResidualOp
     num_goals = feats.destinations.shape[0]
     uniform = jnp.full((feats.current.shape[0], num_goals), -jnp.log(num_goals))
     if opts.use_goal:
-        def pair_ll(e, u, v, o, ok, goal):
-            x, _, h, n = agent_input(e, u, o, ok, goal, opts, grid_size, window_px)
-            mu, var = dtc_predict_one(pred, x)
-            y = target_of(v, u, h, n, opts)
-            return jnp.sum(_log_normal(y, mu, var + pred.hyper.sigma_n**2))
-
-        fn = jax.vmap(pair_ll, in_axes=(None, None, None, None, None, 0))  # goals
-        fn = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None))  # pairs
-        fn = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None))  # agents
-        ll = fn(feats.pair_ego, feats.pair_u, feats.pair_v, feats.pair_others, feats.pair_valid,
-                feats.destinations)  # (N, P, G)
+        # whole arrays over (agents N, pairs P, goals G): the grid and frame do not depend on g
+        h, nn = heading(feats.pair_u, opts.heading_frame)  # (N, P, 2)
+        grid = heading_grid(feats.pair_ego, h, nn, feats.pair_others, feats.pair_valid,
+                            grid_size, window_px)  # (N, P, M^2)
+        shape = grid.shape[:2] + (num_goals,)
+        per_goal = lambda a: jnp.broadcast_to(a[:, :, None], shape + a.shape[2:])  # noqa: E731
+        goal_px = jnp.broadcast_to(feats.destinations, shape + (2,))
+        x = assemble_input(per_goal(grid), per_goal(feats.pair_ego), per_goal(feats.pair_u),
+                           goal_px, per_goal(h), per_goal(nn), opts)  # (N, P, G, D)
+        mu, var = dtc_predict(pred, x.reshape(-1, x.shape[-1]))
+        mu, var = mu.reshape(shape + (2,)), var.reshape(shape + (2,))
+        y = target_of(feats.pair_v, feats.pair_u, h, nn, opts)[:, :, None]  # (N, P, 1, 2)
+        ll = jnp.sum(_log_normal(y, mu, var + pred.hyper.sigma_n**2), axis=-1)  # (N, P, G)
         ll = jnp.sum(jnp.where(feats.pair_mask[..., None], ll, 0.0), axis=1)
         logp = uniform + ll
     else:
@@ -306,22 +309,23 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     def to_image(a):  # (S, N, 2) t-frame -> image
         return a[..., :1] * h0 + a[..., 1:] * n0
 
-    def correction(pos, vel, gp):  # one sample: (N, 2) image -> (N, 2) t-frame
-        def one(i):
-            h, nn = heading(vel[i], opts.heading_frame)
-            grid = heading_grid(pos[i], h, nn, pos, feats.agent_mask & not_self[i], grid_size,
-                                window_px)
-            x = assemble_input(grid, pos[i], vel[i], gp[i], h, nn, opts)
-            mu, _ = dtc_predict_one(pred, x)
-            c = mu[0] * h + mu[1] * nn
-            return jnp.stack([c @ h0[i], c @ n0[i]])
+    neighbours = feats.agent_mask[None, :] & not_self  # (N, N): whom agent i counts
 
-        return jax.vmap(one)(jnp.arange(n))
+    def correction(pos, vel, gp):  # (S, N, 2) image -> (S, N, 2) t-frame, whole arrays
+        # (a vmap over samples and agents of the one-agent functions is 40x slower on XLA CPU:
+        # 280 vs 7 ms per rollout of N = 10 padded to 16, S = 100, H = 20)
+        h, nn = heading(vel, opts.heading_frame)
+        others = jnp.broadcast_to(pos[:, None], pos.shape[:2] + pos.shape[1:])  # (S, N, N, 2)
+        grid = heading_grid(pos, h, nn, others, neighbours, grid_size, window_px)
+        x = assemble_input(grid, pos, vel, gp, h, nn, opts)  # (S, N, D)
+        mu = dtc_mean(pred, x.reshape(-1, x.shape[-1])).reshape(pos.shape)
+        c = mu[..., :1] * h + mu[..., 1:] * nn
+        return jnp.stack([jnp.sum(c * h0, axis=-1), jnp.sum(c * n0, axis=-1)], axis=-1)
 
     def step(state, eps):  # state (S, N, 2, 3); eps (3, S, N, 2)
         p, u, d = state[..., 0], state[..., 1], state[..., 2]
         if use_gp:
-            c = jax.vmap(correction)(origin + to_image(p), to_image(u + d), goal_px)
+            c = correction(origin + to_image(p), to_image(u + d), goal_px)
         else:
             c = jnp.zeros_like(p)
         u = u + sd_u * eps[0]

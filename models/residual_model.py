@@ -44,7 +44,6 @@ import numpyro.distributions as dist
 from jax import Array
 from jax.typing import ArrayLike
 
-from crowdgp.models.grids import cell_of
 
 #: speed is divided by this (px/step) before it enters the kernel, so its lengthscale is ~1
 SPEED_UNIT = 10.0
@@ -129,22 +128,25 @@ class ResidualOptions:
 
 
 def heading(u: ArrayLike, heading_frame: bool = True) -> tuple[Array, Array]:
-    """Unit heading ``h`` and normal ``n = (-h_y, h_x)`` of a mean velocity ``u (2,)``.
+    """Unit heading ``h`` and normal ``n = (-h_y, h_x)`` of a mean velocity ``u (..., 2)``.
 
-    With ``heading_frame=False`` the image axes ``(1, 0)``, ``(0, 1)``.
+    With ``heading_frame=False`` the image axes ``(1, 0)``, ``(0, 1)``. Leading axes are batch
+    axes (one agent: ``(2,)``).
     """
     u = jnp.asarray(u)
-    speed = jnp.linalg.norm(u)
-    h = jnp.where(speed > MIN_SPEED, u / jnp.maximum(speed, MIN_SPEED), jnp.array([1.0, 0.0]))
+    speed = jnp.sqrt(jnp.sum(u * u, axis=-1, keepdims=True))
+    east = jnp.broadcast_to(jnp.array([1.0, 0.0], dtype=u.dtype), u.shape)
+    h = jnp.where(speed > MIN_SPEED, u / jnp.maximum(speed, MIN_SPEED), east)
     if not heading_frame:
-        h = jnp.array([1.0, 0.0], dtype=u.dtype)
-    return h, jnp.stack([-h[1], h[0]])
+        h = east
+    return h, jnp.stack([-h[..., 1], h[..., 0]], axis=-1)
 
 
 def to_frame(vec: ArrayLike, h: Array, n: Array) -> Array:
-    """Image vector(s) ``(..., 2)`` -> heading-frame components ``(..., 2)`` (along, lateral)."""
+    """Image vector(s) ``(..., 2)`` -> heading-frame components ``(..., 2)`` (along, lateral);
+    ``h``, ``n`` ``(2,)`` or broadcastable to ``vec``."""
     vec = jnp.asarray(vec)
-    return jnp.stack([vec @ h, vec @ n], axis=-1)
+    return jnp.stack([jnp.sum(vec * h, axis=-1), jnp.sum(vec * n, axis=-1)], axis=-1)
 
 
 def from_frame(y: ArrayLike, h: Array, n: Array) -> Array:
@@ -156,15 +158,24 @@ def from_frame(y: ArrayLike, h: Array, n: Array) -> Array:
 def heading_grid(ego, h, n, others, valid, grid_size: int, window_px: float) -> Array:
     """``(M^2,)`` neighbour counts in the heading frame (eq. 2 with rotated offsets).
 
-    ``others (K, 2)`` pixels, ``valid (K,)`` (the caller excludes the agent itself). The cell index
-    is ``a + M b`` with ``a`` along the normal ``n`` and ``b`` along the heading (``b = M-1``
-    ahead); half-open cells as in :mod:`crowdgp.models.grids`.
+    ``ego``, ``h``, ``n`` ``(2,)``; ``others (K, 2)`` pixels, ``valid (K,)`` (the caller excludes
+    the agent itself). Leading axes are batch axes: ``ego``, ``h``, ``n`` ``(..., 2)`` with
+    ``others (..., K, 2)``, ``valid (..., K)`` give ``(..., M^2)``. The cell index is ``a + M b``
+    with ``a`` along the normal ``n`` and ``b`` along the heading (``b = M-1`` ahead); half-open
+    cells as in :mod:`crowdgp.models.grids`.
     """
-    offset = jnp.asarray(others) - jnp.asarray(ego)
-    rel = jnp.stack([offset @ n, offset @ h], axis=-1)
-    index, inside = cell_of(rel, grid_size, window_px)
-    ok = jnp.asarray(valid) & inside & jnp.all(jnp.isfinite(offset), axis=-1)
-    return jnp.zeros(grid_size * grid_size, offset.dtype).at[index].add(ok.astype(offset.dtype))
+    h, n = jnp.asarray(h)[..., None, :], jnp.asarray(n)[..., None, :]
+    offset = jnp.asarray(others) - jnp.asarray(ego)[..., None, :]
+    rel = jnp.stack([jnp.sum(offset * n, axis=-1), jnp.sum(offset * h, axis=-1)], axis=-1)
+    ok = jnp.asarray(valid) & jnp.all(jnp.isfinite(offset), axis=-1)
+    # one-hot columns and rows contracted over neighbours (as crowdgp.models.grids does) instead
+    # of a scatter-add: the same integer counts, several times faster on XLA CPU
+    ab = jnp.floor((rel + window_px / 2.0) / (window_px / grid_size))
+    cells = jnp.arange(grid_size, dtype=offset.dtype)
+    oa = ((ab[..., 0, None] == cells) & ok[..., None]).astype(offset.dtype)  # (..., K, M)
+    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
+    grid = jnp.einsum("...jb,...ja->...ba", ob, oa)  # index a + M b
+    return grid.reshape(grid.shape[:-2] + (grid_size * grid_size,))
 
 
 def agent_input(ego, u, others, valid, goal_px, opts: ResidualOptions, grid_size: int,
@@ -185,16 +196,18 @@ def agent_input(ego, u, others, valid, goal_px, opts: ResidualOptions, grid_size
 
 
 def assemble_input(grid, ego, u, goal_px, h, n, opts: ResidualOptions) -> Array:
-    """Concatenate the enabled input blocks ``[grid, goal (cos, sin), speed]`` -> ``(D,)``."""
+    """Concatenate the enabled input blocks ``[grid, goal (cos, sin), speed]`` -> ``(D,)``
+    (leading axes are batch axes: ``(..., D)``)."""
     parts = []
     if opts.use_grid:
         parts.append(grid)
     if opts.use_goal:
         d = to_frame(jnp.asarray(goal_px) - jnp.asarray(ego), h, n)
-        parts.append(d / jnp.maximum(jnp.linalg.norm(d), 1e-6))
+        parts.append(d / jnp.maximum(jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True)), 1e-6))
     if opts.speed_on:
-        parts.append(jnp.linalg.norm(jnp.asarray(u))[None] / SPEED_UNIT)
-    return jnp.concatenate(parts)
+        u = jnp.asarray(u)
+        parts.append(jnp.sqrt(jnp.sum(u * u, axis=-1, keepdims=True)) / SPEED_UNIT)
+    return jnp.concatenate(parts, axis=-1)
 
 
 def target_of(v, u, h, n, opts: ResidualOptions) -> Array:
@@ -322,3 +335,28 @@ def dtc_predict_one(pred: DTCPredictor, x_star: ArrayLike) -> tuple[Array, Array
 
     h = pred.hyper
     return jax.vmap(one)(h.sigma_f, h.lengthscale, h.mean, pred.a, pred.b)
+
+
+def dtc_predict(pred: DTCPredictor, x_star: ArrayLike) -> tuple[Array, Array]:
+    """Latent means and variances ``(B, 2)``, ``(B, 2)`` at ``B`` inputs ``(B, D)``:
+    :func:`dtc_predict_one` as one kernel matrix per GP."""
+    x_star = jnp.asarray(x_star)
+
+    def one(sf, ls, mu, a, b):
+        k = se_ard_matrix(x_star, pred.z, sf, ls)  # (B, m)
+        return mu + k @ a, jnp.maximum(sf**2 + jnp.sum((k @ b) * k, axis=-1), 0.0)
+
+    h = pred.hyper
+    return jax.vmap(one, out_axes=-1)(h.sigma_f, h.lengthscale, h.mean, pred.a, pred.b)
+
+
+def dtc_mean(pred: DTCPredictor, x_star: ArrayLike) -> Array:
+    """Latent means ``(B, 2)`` of both GPs at ``B`` inputs ``(B, D)``: the mean of
+    :func:`dtc_predict_one` as one kernel matrix per GP (no variance)."""
+    x_star = jnp.asarray(x_star)
+
+    def one(sf, ls, mu, a):
+        return mu + se_ard_matrix(x_star, pred.z, sf, ls) @ a
+
+    h = pred.hyper
+    return jax.vmap(one, out_axes=-1)(h.sigma_f, h.lengthscale, h.mean, pred.a)
