@@ -454,24 +454,64 @@ def _column_text(name: str, values: NDArray) -> list[str]:
     return out.tolist()
 
 
+HEADER = ",".join(COLUMNS) + "\n"
+
+
+def _gzip_member(text: str) -> bytes:
+    """``text`` as one gzip member (header ``mtime=0``, no file name): the same bytes every time."""
+    buf = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=buf, mtime=0, compresslevel=COMPRESS_LEVEL) as gz:
+        gz.write(text.encode("utf-8"))
+    return buf.getvalue()
+
+
 def write_predictions(path: str | Path, rows: Rows, *, chunk: int = 200_000) -> None:
     """Write ``predictions.csv`` (or ``.csv.gz``, byte-identical on reruns) atomically.
 
     Floats are written with ``repr`` (shortest text that reads back to the same double), so a
     table recomputed from the file equals the one computed in memory. Rows are formatted in
     chunks of ``chunk`` (each distinct value once, :func:`_column_text`) and handed to the (gzip)
-    stream as one block each.
+    stream as one block each. A ``.gz`` file holds the header line as its own gzip member, then
+    the rows as a second one (any gzip reader reads the members as one stream), so that
+    :func:`concat_predictions` can join files without recompressing them.
     """
     path = Path(path)
     n = len(rows[COLUMNS[0]])
+    gz = path.suffix == ".gz"
     # the temporary file ends like path (.gz or not), so _open_text picks the same format
-    with atomic_path(path) as tmp, _open_text(tmp, "w") as fh:
-        fh.write(",".join(COLUMNS) + "\n")
-        for lo in range(0, n, chunk):
-            cols = [_column_text(name, rows[name][lo : lo + chunk]) for name in COLUMNS]
-            buf = io.StringIO()
-            csv.writer(buf, lineterminator="\n").writerows(zip(*cols))
-            fh.write(buf.getvalue())
+    with atomic_path(path) as tmp:
+        if gz:
+            tmp.write_bytes(_gzip_member(HEADER))
+        with _open_text(tmp, "a" if gz else "w") as fh:
+            if not gz:
+                fh.write(HEADER)
+            for lo in range(0, n, chunk):
+                cols = [_column_text(name, rows[name][lo : lo + chunk]) for name in COLUMNS]
+                buf = io.StringIO()
+                csv.writer(buf, lineterminator="\n").writerows(zip(*cols))
+                fh.write(buf.getvalue())
+
+
+def concat_predictions(path: str | Path, parts: Sequence[str | Path]) -> None:
+    """Write ``path`` (``.csv.gz``) as the rows of every file of ``parts`` in order, atomically.
+
+    Each part must be a ``.csv.gz`` written by :func:`write_predictions`: its rows member is
+    copied byte for byte after one header member, so the result reads exactly like
+    ``write_predictions(path, concat_rows([read_predictions(p) for p in parts]))`` without
+    parsing or recompressing anything (seconds instead of tens of seconds).
+
+    Raises:
+        DataError: a part that does not start with :func:`write_predictions`' header member.
+    """
+    path = Path(path)
+    head = _gzip_member(HEADER)
+    with atomic_path(path) as tmp, open(tmp, "wb") as out:
+        out.write(head)
+        for part in parts:
+            data = Path(part).read_bytes()
+            if not data.startswith(head):
+                raise DataError(Path(part), "not a predictions file of this crowdgp version (header member)", 1)
+            out.write(data[len(head):])
 
 
 def read_predictions(path: str | Path) -> Rows:

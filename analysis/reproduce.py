@@ -113,7 +113,6 @@ def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
     return paths
 
 
-SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp")
 
 
 def _fit_stage(scene, config, out: Path, cache, stages):
@@ -181,36 +180,9 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     return loaded.tree, info
 
 
-def _evaluate_stage(scene, config, out: Path, cache, stages, name, build, scenarios, protocols, progress, extra):
-    """Rows (and samples) of one method: ``.cache/predictions_<name>.csv.gz`` (+ ``samples_<name>.nc``)."""
-    from crowdgp.analysis.evaluate import evaluate, read_predictions, write_predictions
-    from crowdgp.analysis.samples import SampleCollector, write_samples
-
-    rows_path = out / ".cache" / f"predictions_{name}.csv.gz"
-    samples_path = out / ".cache" / f"samples_{name}.nc"
-    key = cache.key(f"evaluate_{name}", method=name, protocols=list(protocols), **extra)
-    payload = cache.lookup(f"evaluate_{name}", key)
-    if payload is not None:
-        stages.note(f"evaluate {name}", "reused (inputs unchanged)")
-        return read_predictions(rows_path), payload, samples_path if payload["sampled"] else None
-    predictor = build(name)
-    collector = SampleCollector(scene, config, [name]) if name in SAMPLED_METHODS else None
-    ev = stages.run(f"evaluate {name}", evaluate, scene, [predictor], config, protocols=protocols,
-                    scenarios=scenarios or None, progress=progress, sink=collector)
-    write_predictions(rows_path, ev.rows)
-    outputs = [rows_path]
-    if collector is not None:
-        write_samples(samples_path, collector.dataset(scene.data_hash))
-        outputs.append(samples_path)
-    payload = {"num_pairs": {f"{p}/{m}": n for (p, m), n in ev.num_pairs.items()},
-               "reused_rollout": bool(ev.reused_rollout[name]), "sampled": collector is not None}
-    cache.store(f"evaluate_{name}", key, outputs, payload)
-    return ev.rows, payload, samples_path if collector is not None else None
-
-
 def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Sequence[str] = DEFAULT_METHODS,
               protocols: Sequence[str] = ("paper", "full"), progress: bool = True, inference: str = "map",
-              posterior: str | Path | None = None, resume: bool = True) -> dict:
+              posterior: str | Path | None = None, resume: bool = True, jobs: int = 1) -> dict:
     """Run the whole study; returns the ``run.json`` content.
 
     Args:
@@ -218,12 +190,15 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
             (or read ``posterior``), write its diagnostics and evaluate ``ours_nuts`` beside ``ours``.
         posterior: a posterior file from ``crowdgp fit --inference nuts`` to use instead of sampling.
         resume: reuse finished stages whose inputs are unchanged (:mod:`crowdgp.analysis.stage_cache`).
+        jobs: evaluate this many methods at once in worker processes
+            (:mod:`crowdgp.analysis.method_jobs`; the same outputs, byte for byte, as ``jobs=1``).
     """
-    from crowdgp.analysis.evaluate import concat_rows, write_predictions
+    from crowdgp import compile_cache
+    from crowdgp.analysis.evaluate import concat_predictions, concat_rows
+    from crowdgp.analysis.method_jobs import MethodJob, concat_scores, run_methods
     from crowdgp.analysis.findings import findings
     from crowdgp.analysis.samples import (
-        merge_samples, plot_reliability, read_samples, sample_metrics_markdown, sample_table_rows, score_samples,
-        write_samples,
+        merge_samples, plot_reliability, read_samples, sample_metrics_markdown, sample_table_rows, write_samples,
     )
     from crowdgp.analysis.scenarios import select_scenarios, write_scenarios
     from crowdgp.analysis.stage_cache import StageCache
@@ -246,34 +221,44 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     scenarios = stages.run("scenarios", select_scenarios, scene, config) if "paper" in protocols else []
     if scenarios:
         write_scenarios(out / "scenarios.csv", scenarios, scene)
-    split = train_split(scene, config.num_train)
+    train_split(scene, config.num_train)  # a bad split fails here, before any work
     fit = _fit_stage(scene, config, out, cache, stages)
     tree, nuts_info = (None, None)
     if inference == "nuts":
         tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fit, posterior, progress)
     goal_acc = stages.run("goal inference", goal_inference_report, scene, config, fit, out)
 
-    def build(name):
-        return build_predictors(scene, split, config, fit, [name], posterior=tree)[0]
+    method_jobs = [
+        MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(), tuple(protocols),
+                  tuple(scenarios), {"posterior": nuts_info["posterior_sha256"]} if name == "ours_nuts" else {},
+                  str(out / "posterior.nc") if name == "ours_nuts" else None, resume, progress and jobs <= 1)
+        for name in methods
+    ]
 
-    parts, payloads, sample_files = [], {}, []
-    for name in methods:
-        extra = {"posterior": nuts_info["posterior_sha256"]} if name == "ours_nuts" else {}
-        rows, payload, samples_path = _evaluate_stage(scene, config, out, cache, stages, name, build, scenarios,
-                                                      protocols, progress, extra)
-        parts.append(rows)
-        payloads[name] = payload
-        if samples_path is not None:
-            sample_files.append(samples_path)
-    rows = concat_rows(parts)
-    stages.run("write predictions", write_predictions, out / "predictions.csv.gz", rows)
+    def done(res):
+        for stage, seconds in res.seconds.items():
+            stages.times[stage] = seconds
+            if progress:
+                print(f"    {stage}: {seconds:.1f} s", flush=True)
+        if res.reused:
+            stages.note(f"evaluate {res.name}", "reused (inputs unchanged)")
+            if f"evaluate_{res.name}" not in cache.reused:  # a worker's cache told us
+                cache.reused.append(f"evaluate_{res.name}")
+
+    t_eval = time.perf_counter()
+    results = run_methods(method_jobs, jobs, on_done=done, scene=scene, fit=fit, tree=tree, cache=cache)
+    stages.times["evaluate (all methods, wall)"] = time.perf_counter() - t_eval
+    payloads = {r.name: r.payload for r in results}
+    rows = concat_rows([r.rows for r in results])
+    stages.run("write predictions", concat_predictions, out / "predictions.csv.gz", [r.rows_path for r in results])
     table = stages.run("table", compute_table, rows, config)
     sample_md, sample_counts = "", {}
-    if sample_files:
-        samples = merge_samples([read_samples(f) for f in sample_files])
+    sampled = [r for r in results if r.samples_path is not None]
+    if sampled:
+        samples = merge_samples([read_samples(r.samples_path) for r in sampled])
         write_samples(out / "samples.nc", samples)
-        samples = read_samples(out / "samples.nc")  # score exactly what the file holds
-        scores = stages.run("sample metrics", score_samples, samples, config.horizons)
+        samples = read_samples(out / "samples.nc")  # the tables read what the file holds
+        scores = concat_scores([r.scores for r in sampled])  # each scored from its own file: the same values
         sample_rows = sample_table_rows(samples, config, scores)
         plot_reliability(samples, scores, [h for h in config.horizons if h in (1, 5, config.max_horizon)],
                          out / "reliability.png")
@@ -305,7 +290,10 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         stage_notes=stages.notes,
         reused_stages=cache.reused,
         total_seconds=round(time.perf_counter() - t_start, 3),
-        peak_memory_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        peak_memory_mib=round(max(resource.getrusage(who).ru_maxrss for who in
+                                  (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024, 1),
+        jobs=jobs,
+        compile_cache=compile_cache.active(),
         scored_pairs={k: n for p in payloads.values() for k, n in p["num_pairs"].items()},
         sample_predictions=sample_counts,
         sample_frame_stride=config.sample_frame_stride,

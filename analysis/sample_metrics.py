@@ -60,17 +60,33 @@ def kde_log_density(samples: ArrayLike, points: ArrayLike | None = None) -> NDAr
     loo = points is None
     q = x if loo else np.asarray(points, dtype=np.float64)
     bw = kde_bandwidth(x)
-    a, b, d = bw[..., 0, 0], bw[..., 0, 1], bw[..., 1, 1]
-    det = a * d - b * b
-    inv = np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2) / det[..., None, None]
-    diff = q[..., :, None, :] - x[..., None, :, :]  # (..., Q, S, 2)
-    maha = np.einsum("...qsi,...ij,...qsj->...qs", diff, inv, diff)
+    # whiten with the bandwidth's Cholesky factor L (bw = L L^T): maha = |L^-1 (q - x)|^2, as two
+    # broadcast differences (several times faster than an einsum with the 2 x 2 inverse)
+    l11 = np.sqrt(bw[..., 0, 0])
+    l21 = bw[..., 1, 0] / l11
+    l22 = np.sqrt(bw[..., 1, 1] - l21 * l21)
+    centre = x.mean(axis=-2, keepdims=True)
+
+    def white(p):  # (..., K, 2) -> the two whitened coordinates (..., K)
+        p = p - centre
+        u = p[..., 0] / l11[..., None]
+        return u, (p[..., 1] - l21[..., None] * u) / l22[..., None]
+
+    xu, xv = white(x)
+    qu, qv = (xu, xv) if loo else white(q)
+    du = qu[..., :, None] - xu[..., None, :]  # (..., Q, S)
+    dv = qv[..., :, None] - xv[..., None, :]
+    log_k = du * du
+    log_k += dv * dv
+    log_k *= -0.5  # -maha / 2
     s = x.shape[-2]
-    log_k = -0.5 * maha - np.log(2 * np.pi) - 0.5 * np.log(det)[..., None, None]
     if loo:
-        log_k = np.where(np.eye(s, dtype=bool), -np.inf, log_k)
+        log_k[..., np.arange(s), np.arange(s)] = -np.inf
     top = log_k.max(axis=-1, keepdims=True)
-    return (top[..., 0] + np.log(np.exp(log_k - top).sum(axis=-1))) - np.log(s - 1 if loo else s)
+    log_k -= top
+    np.exp(log_k, out=log_k)
+    log_norm = np.log(2 * np.pi) + np.log(l11) + np.log(l22)  # + 0.5 log det(bw)
+    return top[..., 0] + np.log(log_k.sum(axis=-1)) - log_norm[..., None] - np.log(s - 1 if loo else s)
 
 
 def _step_mask(truth_steps: NDArray, num_steps: int) -> NDArray[np.bool_]:
@@ -95,7 +111,7 @@ class StepScores:
         hdr_level: ``(P, T)`` the truth's HDR level ``q`` (NaN past the track).
     """
 
-    def __init__(self, samples: ArrayLike, truth: ArrayLike, truth_steps: ArrayLike, *, chunk: int = 256):
+    def __init__(self, samples: ArrayLike, truth: ArrayLike, truth_steps: ArrayLike, *, chunk: int = 64):
         x = np.asarray(samples, dtype=np.float64)
         y = np.asarray(truth, dtype=np.float64)
         m = np.asarray(truth_steps, dtype=np.int64)

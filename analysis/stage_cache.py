@@ -50,13 +50,17 @@ class StageCache:
     Args:
         out: the output folder. base: inputs shared by every stage (config JSON, data hash).
         enabled: ``False`` ignores every manifest (``--no-resume``), but still writes them.
+        clean: remove stale temporary files of a killed run (the run's own process does; a
+            worker process of the same run must not, it would remove a sibling's files).
     """
 
-    def __init__(self, out: Path, base: dict[str, Any], *, enabled: bool = True):
+    def __init__(self, out: Path, base: dict[str, Any], *, enabled: bool = True, clean: bool = True):
         self.out = Path(out)
         self.base = dict(base, source=source_hash())
         self.enabled = enabled
         self.reused: list[str] = []
+        if not clean:
+            return
         for stale in self.out.glob(".*.tmp*"):
             stale.unlink(missing_ok=True)
         for stale in (self.out / MANIFEST_DIR).glob(".*.tmp*"):

@@ -225,6 +225,9 @@ def _reproduce_args(p):
                                                       "(with --inference nuts: use it instead of sampling)")
     p.add_argument("--no-resume", action="store_true", help="recompute every stage (default: reuse finished "
                                                            "stages whose config, data and code are unchanged)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="methods evaluated at once in worker processes (default: the CPU count, at most 4; "
+                        "1: all in this process). Outputs do not depend on it")
 
 
 def _benchmark_args(p):
@@ -254,8 +257,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import crowdgp
+    from crowdgp import compile_cache
 
     crowdgp.enable_x64()
+    compile_cache.enable()  # compiled XLA programs reused across runs (CROWDGP_JAX_CACHE=off: not)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -229,8 +229,9 @@ def test_predict_with_a_damaged_model_file_exit_2(eth_dir, work):
 @pytest.fixture(scope="module")
 def reproduced(fitted, eth_dir, work):
     out_dir = work / "tmp" / "r"
+    # two worker processes here, one process in the kill/resume test: their outputs must be identical
     rc, out, err = run_cli(["reproduce", *TINY, "--data", eth_dir, "--out", out_dir,
-                            "--methods", "ours", "constant_velocity", "--no-progress"])
+                            "--methods", "ours", "constant_velocity", "--no-progress", "--jobs", "2"])
     assert rc == 0, err
     return out_dir, out
 
@@ -284,7 +285,8 @@ def test_reproduced_table_recomputes_from_predictions(reproduced):
 def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduced, eth_dir, work):
     """Kill a ``reproduce`` subprocess once its fit is done; the files on disk are whole; re-running
     reuses the fit, completes, and gives byte-identical ``table.csv``, ``predictions.csv.gz`` and
-    ``samples.nc`` to the uninterrupted run (same command, same seed)."""
+    ``samples.nc`` to the uninterrupted run (same command and seed; that run used two worker
+    processes, this one evaluates in its own process)."""
     import os
     import signal
     import time
@@ -292,7 +294,7 @@ def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduc
     first_dir, _ = reproduced
     out_dir = work / "tmp" / "killed"
     argv = ["reproduce", *TINY, "--data", eth_dir, "--out", out_dir, "--methods", "ours", "constant_velocity",
-            "--no-progress"]
+            "--no-progress", "--jobs", "1"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "crowdgp.cli", *map(str, argv)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

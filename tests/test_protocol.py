@@ -14,6 +14,8 @@ import pytest
 from crowdgp.analysis.evaluate import (
     COLUMNS,
     MISSING,
+    concat_predictions,
+    concat_rows,
     evaluate,
     full_frames,
     paper_items,
@@ -459,6 +461,31 @@ def test_predictions_file_roundtrip_and_table(run, tmp_path):
         ("full", "fde"),
         ("full", "collision_rate"),
     }
+
+
+def test_concatenated_prediction_files_read_as_the_rows_written_at_once(run, tmp_path):
+    """``concat_predictions`` joins per-method files without recompressing: the result reads (and
+    decompresses) exactly like one file of all the rows; a file of another writer is refused."""
+    rows = run[0].rows
+    n = len(rows["step"])
+    parts = [{k: v[:n // 3] for k, v in rows.items()}, {k: v[n // 3:n // 3] for k, v in rows.items()},
+             {k: v[n // 3:] for k, v in rows.items()}]  # the middle part is empty
+    paths = []
+    for i, part in enumerate(parts):
+        paths.append(tmp_path / f"part{i}.csv.gz")
+        write_predictions(paths[-1], part)
+    joined, whole = tmp_path / "joined.csv.gz", tmp_path / "whole.csv.gz"
+    concat_predictions(joined, paths)
+    write_predictions(whole, concat_rows(parts))
+    assert gzip.decompress(joined.read_bytes()) == gzip.decompress(whole.read_bytes())
+    back = read_predictions(joined)
+    for k in COLUMNS:
+        assert np.array_equal(back[k], rows[k]), k
+    foreign = tmp_path / "foreign.csv.gz"
+    foreign.write_bytes(gzip.compress(gzip.decompress(whole.read_bytes())))  # one member, other header
+    with pytest.raises(DataError, match="foreign.csv.gz.*header member"):
+        concat_predictions(tmp_path / "bad.csv.gz", [paths[0], foreign])
+    assert not (tmp_path / "bad.csv.gz").exists()
 
 
 def _hand_rows(entries):
