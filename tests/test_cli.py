@@ -257,7 +257,9 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
         assert key in run, key
     assert run["data_sha256"] == eth_scene.data_hash
     assert Config.from_dict(run["config"]) == TINY_CONFIG
-    assert {"fit", "evaluate ours", "evaluate constant_velocity", "table", "sample metrics"} <= set(run["stage_seconds"])
+    assert {"fit", "evaluate ours", "evaluate constant_velocity", "table", "sample metrics ours",
+            "evaluate (all methods, wall)"} <= set(run["stage_seconds"])
+    assert run["jobs"] == 2
     for key in ("seeds", "packages", "reused_stages", "sample_predictions"):
         assert key in run, key
     # the sample-based rows of issue 5 for the sampling method only
