@@ -15,6 +15,7 @@ mean); the log transform is only the optimiser's coordinates (no Jacobian is add
 from __future__ import annotations
 
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -129,13 +130,27 @@ def _bounds(config: Config, num_cells: int, mean_function: str) -> list[tuple[fl
     return lb
 
 
-def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tuple[NDArray, float, bool]:
-    """Optimise one GP; ``data_one`` has batch ``(1, 1)``. Returns (log-params, objective, ok)."""
+def _starts(data_one: Collapsed, config: Config, rng: np.random.Generator) -> list[NDArray]:
+    """The L-BFGS-B starting points of one GP (log-parameters), drawing from ``rng``."""
     num_cells = data_one.inputs.shape[-1]
-    mf, prior, jitter = config.mean_function, config.prior, config.jitter
-    bounds = _bounds(config, num_cells, mf)
+    bounds = _bounds(config, num_cells, config.mean_function)
     lo = np.array([b[0] for b in bounds])
     hi = np.array([b[1] for b in bounds])
+    u0 = _initial_point(data_one, num_cells, config.mean_function)
+    # restart 1 (if any) from unit scales, the default start of scikit-learn's kernels (sigma_f =
+    # sigma_n = 1 px/step, lengthscales 2): the other basin that the data-scaled start can miss
+    # (performance issue: on 2 of 8 ETH GPs scikit-learn's optimum was 0.05-0.08 nats higher);
+    # the rest from the data-scaled start jittered by N(0, 1) in log space
+    unit = u0.copy()
+    unit[0], unit[num_cells + 1] = 0.0, 0.0
+    jittered = [np.clip(u0 + rng.normal(0.0, 1.0, size=u0.shape), lo, hi) for _ in range(config.map_restarts)]
+    return [u0] + ([np.clip(unit, lo, hi)] + jittered[1:] if config.map_restarts else [])
+
+
+def _optimise(data_one: Collapsed, config: Config, start: NDArray) -> scipy.optimize.OptimizeResult:
+    """One L-BFGS-B run of one GP from ``start`` within the config's bounds."""
+    num_cells = data_one.inputs.shape[-1]
+    mf, prior, jitter = config.mean_function, config.prior, config.jitter
 
     def fun(u):
         val, grad = _value_and_grad(jnp.asarray(u), data_one, mf, prior, jitter)
@@ -144,32 +159,35 @@ def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tu
             return 1e30, np.zeros_like(u)
         return val, np.asarray(grad, dtype=np.float64)
 
-    u0 = _initial_point(data_one, num_cells, mf)
-    # restart 1 (if any) from unit scales, the default start of scikit-learn's kernels (sigma_f =
-    # sigma_n = 1 px/step, lengthscales 2): the other basin that the data-scaled start can miss
-    # (performance issue: on 2 of 8 ETH GPs scikit-learn's optimum was 0.05-0.08 nats higher);
-    # the rest from the data-scaled start jittered by N(0, 1) in log space
-    unit = u0.copy()
-    unit[0], unit[num_cells + 1] = 0.0, 0.0
-    jittered = [np.clip(u0 + rng.normal(0.0, 1.0, size=u0.shape), lo, hi) for _ in range(config.map_restarts)]
-    starts = [u0] + ([np.clip(unit, lo, hi)] + jittered[1:] if config.map_restarts else [])
+    return scipy.optimize.minimize(
+        fun, start, jac=True, method="L-BFGS-B", bounds=_bounds(config, num_cells, mf),
+        options={"maxiter": 2000, "maxfun": 4000, "ftol": 1e-12, "gtol": 1e-7},
+    )
+
+
+def _best(results) -> tuple[NDArray, float, bool]:
+    """The lowest objective of several runs (the first of equals, in start order)."""
     best = None
-    for start in starts:
-        res = scipy.optimize.minimize(
-            fun, start, jac=True, method="L-BFGS-B", bounds=bounds,
-            options={"maxiter": 2000, "maxfun": 4000, "ftol": 1e-12, "gtol": 1e-7},
-        )
+    for res in results:
         if best is None or res.fun < best.fun:
             best = res
     return best.x, float(best.fun), bool(best.success)
 
 
-def fit_map(goal_data: GoalData, config: Config) -> InteractionFit:
+def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tuple[NDArray, float, bool]:
+    """Optimise one GP; ``data_one`` has batch ``(1, 1)``. Returns (log-params, objective, ok)."""
+    return _best(_optimise(data_one, config, u) for u in _starts(data_one, config, rng))
+
+
+def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) -> InteractionFit:
     """Fit all 2G GPs by MAP (type-II ML with ``config.prior == "flat"``).
 
     Args:
         goal_data: training pairs by true goal (:func:`crowdgp.models.features.pairs_by_goal`).
         config: model options (mean function, prior, bounds, restarts, jitter, seed).
+        threads: optimisations run at once (default: the CPU count). Every start of every GP is
+            its own L-BFGS-B run; the starts are drawn first, in one fixed order, so the result
+            does not depend on ``threads`` (JAX releases the GIL while it computes).
     """
     require_x64()
     data = collapse_goal_data(goal_data)
@@ -179,12 +197,24 @@ def fit_map(goal_data: GoalData, config: Config) -> InteractionFit:
     us = np.zeros((num_goals, 2, num_cells + 3))
     obj = np.zeros((num_goals, 2))
     ok = np.zeros((num_goals, 2), bool)
+    tasks = []  # (g, a, data of that GP, its starts), the starts drawn in the order (g, a)
     for g in range(num_goals):
         for a in range(2):
             one = jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], data)
-            u, f, success = fit_one(one, config, rng)
-            us[g, a, : len(u)] = u
-            obj[g, a], ok[g, a] = -f, success
+            tasks.append((g, a, one, _starts(one, config, rng)))
+    runs = [(i, one, u) for i, (_, _, one, starts) in enumerate(tasks) for u in starts]
+    threads = max(1, threads if threads is not None else (os.cpu_count() or 1))
+    if threads == 1:
+        results = [_optimise(one, config, u) for _, one, u in runs]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(threads, len(runs))) as pool:
+            results = list(pool.map(lambda r: _optimise(r[1], config, r[2]), runs))
+    for i, (g, a, _, _) in enumerate(tasks):
+        u, f, success = _best(res for (j, _, _), res in zip(runs, results) if j == i)
+        us[g, a, : len(u)] = u
+        obj[g, a], ok[g, a] = -f, success
     hyper = Hyper(
         sigma_f=jnp.exp(us[..., 0]),
         lengthscale=jnp.exp(us[..., 1 : 1 + num_cells]),

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
-from crowdgp.inference.map_fit import collapse_goal_data, fit_one, log_marginal
+from crowdgp.inference.map_fit import collapse_goal_data, fit_map, fit_one, log_marginal
 from crowdgp.models.features import GoalData, Pairs, pairs_by_goal, train_split
 from crowdgp.models.gp import (
     Hyper,
@@ -433,3 +433,22 @@ def test_analytic_gradient_equals_reverse_mode(n_real):
     ref = jax.grad(f(mvn_log_density_autodiff), argnums=tuple(range(6)))(*args)
     for a, b in zip(fast, ref):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("mean_function", ["zero", "constant"])
+def test_map_fit_does_not_depend_on_the_number_of_threads(small_goal_data, mean_function):
+    """Every start of every GP is drawn before the optimisations run, so one thread and several
+    give the same hyperparameters bit for bit, and each GP equals its own ``fit_one``."""
+    config = Config(grid_size=2, mean_function=mean_function, prior="flat", map_restarts=2)
+    one = fit_map(small_goal_data, config, threads=1)
+    many = fit_map(small_goal_data, config, threads=3)
+    for a, b in zip(jax.tree.leaves(one.hyper), jax.tree.leaves(many.hyper)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert np.array_equal(one.objective, many.objective)
+    # the starts come from one generator in the order (goal, axis), as fit_one draws them
+    rng = np.random.default_rng(config.map_seed)
+    for g in range(3):
+        for a in range(2):
+            data_one = jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], one.data)
+            _, objective, _ = fit_one(data_one, config, rng)
+            assert -objective == one.objective[g, a]
