@@ -79,7 +79,8 @@ def bench_map_fit(scene, config: Config, repeats: int) -> dict:
     goal_data = pairs_by_goal(scene, cfg, split.train_ids)
     fit_map(goal_data, cfg)  # compile
     fits = []
-    ours = _timeit(lambda: fits.append(fit_map(goal_data, cfg)), repeats)
+    ours = _timeit(lambda: fits.append(fit_map(goal_data, cfg)), repeats)  # a thread per core
+    single = _timeit(lambda: fit_map(goal_data, cfg, threads=1), repeats)  # the same fit, one thread
     ours_lml = fits[-1].log_marginal
 
     def sk_fit():
@@ -107,7 +108,9 @@ def bench_map_fit(scene, config: Config, repeats: int) -> dict:
         ref, ">= 20x faster, log ML >= sklearn - 1e-3 per GP",
         bool(ratio >= 20 and np.all(gap >= -1e-3)),
         log_marginal_crowdgp=ours_lml.tolist(), log_marginal_sklearn=sk_lmls[-1].tolist(),
-        min_log_marginal_gap=float(gap.min()),
+        min_log_marginal_gap=float(gap.min()), threads=os.cpu_count(),
+        single_thread_median_s=float(np.median(single)),
+        single_thread_ratio=float(np.median(ref) / np.median(single)),
     )
 
 
@@ -166,29 +169,41 @@ def bench_predict(scene, config: Config, repeats: int, fit, num_agents: int = 11
 
 
 def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
-    """``crowdgp reproduce`` end to end in a fresh process: wall time and its own peak memory."""
+    """``crowdgp reproduce`` end to end in a fresh process, twice: first with an empty JAX
+    compilation cache (a fresh machine: every program compiles), then again with the cache that
+    run filled (a rerun); wall time, stage times and peak memory of each. The target is judged on
+    the first (cold) run."""
     import subprocess
     import sys
     import tempfile
 
+    from crowdgp.compile_cache import ENV
+
+    runs = []
     with tempfile.TemporaryDirectory(prefix="crowdgp-bench-reproduce-") as tmp:
-        out = Path(tmp) / "out"
         default = Config().to_dict()
         sets = [f"{k}={json.dumps(v)}" for k, v in config.to_dict().items() if v != default[k]]
-        cmd = [sys.executable, "-c", "import sys; from crowdgp.cli import main; sys.exit(main())",
-               "reproduce", "--data", str(scene.source), "--out", str(out), "--no-progress", "--no-resume"]
-        cmd += [a for kv in sets for a in ("--set", kv)]
-        env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"))
-        t0 = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
-            raise RuntimeError(f"crowdgp reproduce failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
-        run = json.loads((out / "run.json").read_text())
-    target = "< 120 s end to end (MAP, both protocols, all methods)"
-    return _result("reproduce", [wall], None, None, target, bool(wall < 120.0 and not quick),
-                   peak_memory_mib=run.get("peak_memory_mib"), stage_seconds=run.get("stage_seconds"),
-                   quick=quick)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"),
+                   **{ENV: str(Path(tmp) / "jax-cache")})
+        for label in ("cold", "warm"):
+            out = Path(tmp) / label
+            cmd = [sys.executable, "-c", "import sys; from crowdgp.cli import main; sys.exit(main())",
+                   "reproduce", "--data", str(scene.source), "--out", str(out), "--no-progress", "--no-resume"]
+            cmd += [a for kv in sets for a in ("--set", kv)]
+            t0 = time.perf_counter()
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                raise RuntimeError(f"crowdgp reproduce failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+            run = json.loads((out / "run.json").read_text())
+            runs.append({"compile_cache": label, "wall_s": wall, "peak_memory_mib": run.get("peak_memory_mib"),
+                         "jobs": run.get("jobs"), "stage_seconds": run.get("stage_seconds")})
+    cold, warm = runs
+    target = "< 120 s end to end (MAP, both protocols, all methods; fresh compilation cache)"
+    return _result("reproduce", [cold["wall_s"]], None, None, target, bool(cold["wall_s"] < 120.0 and not quick),
+                   peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=cold["stage_seconds"],
+                   warm_cache_s=warm["wall_s"], warm_stage_seconds=warm["stage_seconds"], jobs=cold["jobs"],
+                   runs=runs, quick=quick)
 
 
 def synthetic_crowd(scene, num_agents: int, history: int = 8, seed: int = 0):
@@ -356,12 +371,21 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
             extra.append(f"ESS/s on goal {e['goal']} x ({e['pairs']} pairs, {e['distinct']} distinct grids; "
                          f"{e['num_chains']} x ({e['num_warmup']} + {e['num_samples']}), compilation included): "
                          f"collapsed {e['collapsed_ess_per_s']:.2f}, dense {e['dense_ess_per_s']:.3f}")
+        if r["name"] == "map_fit":
+            extra.append(f"{r['threads']} threads (one L-BFGS-B run per start and GP); one thread: "
+                         f"{r['single_thread_median_s']:.3g} s, {r['single_thread_ratio']:.1f}x; log ML gap to "
+                         f"scikit-learn, worst GP: {r['min_log_marginal_gap']:+.2g}")
         if "compile_s" in r:
             extra.append(f"compile (first call) {r['compile_s']:.2f} s")
         if r.get("peak_memory_mib") is not None:
             extra.append(f"peak memory {r['peak_memory_mib']:.0f} MiB")
+        if r.get("warm_cache_s") is not None:
+            extra.append(f"{r['jobs']} worker processes; rerun with the compilation cache of the first run: "
+                         f"{r['warm_cache_s']:.1f} s")
         if r.get("stage_seconds"):
-            extra.append("stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
+            extra.append("stages (first run): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
+        if r.get("warm_stage_seconds"):
+            extra.append("stages (rerun): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["warm_stage_seconds"].items()))
         if extra:
             lines.append(f"\n- {r['name']}: " + "; ".join(extra))
     if scale_rows:
