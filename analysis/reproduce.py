@@ -133,7 +133,7 @@ def _fit_stage(scene, config, out: Path, cache, stages):
     return fit
 
 
-def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progress: bool) -> tuple:
+def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progress: bool, jobs: int = 1) -> tuple:
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
     import shutil
@@ -161,7 +161,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
         if cache.lookup("nuts", key) is not None:
             stages.note("nuts", "reused (inputs unchanged)")
         else:
-            nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress)
+            nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress, workers=jobs)
             save_posterior(target, nf.posterior, config, scene.data_hash, scene.destinations_px)
             cache.store("nuts", key, [target], {"wall_seconds": nf.wall_seconds,
                                                 "gp_seconds": np.asarray(nf.seconds).tolist()})
@@ -225,7 +225,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     fit = _fit_stage(scene, config, out, cache, stages)
     tree, nuts_info = (None, None)
     if inference == "nuts":
-        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fit, posterior, progress)
+        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fit, posterior, progress, jobs)
     goal_acc = stages.run("goal inference", goal_inference_report, scene, config, fit, out)
 
     method_jobs = [

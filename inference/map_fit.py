@@ -204,6 +204,10 @@ def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) 
             tasks.append((g, a, one, _starts(one, config, rng)))
     runs = [(i, one, u) for i, (_, _, one, starts) in enumerate(tasks) for u in starts]
     threads = max(1, threads if threads is not None else (os.cpu_count() or 1))
+    # compile once here: tracing runs NumPyro's effect handlers, whose stack is global, so no two
+    # threads may trace at once (every GP's data have the same padded shape: one program)
+    _, one0, u0 = runs[0]
+    _value_and_grad(jnp.asarray(u0), one0, config.mean_function, config.prior, config.jitter)
     if threads == 1:
         results = [_optimise(one, config, u) for _, one, u in runs]
     else:

@@ -35,6 +35,7 @@ Keys are explicit: GP ``(g, a)`` samples with ``jax.random.fold_in(key, 2 g + a)
 from __future__ import annotations
 
 import functools
+import os
 import time
 from typing import NamedTuple
 
@@ -214,9 +215,68 @@ def median_fit(tree: xr.DataTree, jitter: float = 1e-8) -> InteractionFit:
     )
 
 
+class _GPJob(NamedTuple):
+    """One GP's sampling, as plain data for a worker process: goal ``g``, axis ``a``, its trimmed
+    collapsed data (NumPy), its key (:func:`_key_parts`), the MCMC settings."""
+
+    g: int
+    a: int
+    data: Collapsed
+    key: tuple
+    num_cells: int
+    settings: dict
+    progress: bool
+
+
+class _GPResult(NamedTuple):
+    g: int
+    a: int
+    posterior: xr.Dataset
+    stats: xr.Dataset
+    seconds: float
+
+
+def _key_parts(key) -> tuple:
+    """A JAX key as (raw uint32 data, typed?) so that it crosses a process boundary unchanged."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(key)), True
+    return np.asarray(key), False
+
+
+#: this process's samplers, one MCMC (one compilation) per trimmed data shape and settings
+_SAMPLERS: dict = {}
+
+
+def _sample_gp(job: _GPJob) -> _GPResult:
+    """Sample one GP (in this process or a worker)."""
+    t0 = time.perf_counter()
+    raw, typed = job.key
+    key = jax.random.wrap_key_data(jnp.asarray(raw)) if typed else jnp.asarray(raw)
+    one = jax.tree.map(jnp.asarray, job.data)
+    cache_key = (one.inputs.shape, tuple(sorted(job.settings.items())), job.progress)
+    if cache_key not in _SAMPLERS:
+        _SAMPLERS[cache_key] = make_mcmc(**job.settings, progress=job.progress)
+    mcmc = run_one(_SAMPLERS[cache_key], one, key)
+    p, s = _to_tree(mcmc, job.g, job.a, job.num_cells)
+    return _GPResult(job.g, job.a, p, s, time.perf_counter() - t0)
+
+
+def _init_worker(cache_dir: str | None) -> None:
+    """A NUTS worker process: CPU, float64, one BLAS thread, the parent's compilation cache."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import crowdgp
+    from crowdgp import compile_cache
+
+    crowdgp.enable_x64()
+    if cache_dir:
+        compile_cache.enable(cache_dir)
+    blas_one_thread()  # the limit stays for the life of the worker
+
+
 def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, num_warmup: int = 1000,
              num_samples: int = 1000, target_accept: float = 0.8, max_tree_depth: int = 10,
-             chain_method: str = "sequential", progress: bool = False, trim: bool = True) -> NutsFit:
+             chain_method: str = "sequential", progress: bool = False, trim: bool = True,
+             workers: int = 1) -> NutsFit:
     """Sample the hyperparameter posterior of every GP with NUTS (weak priors).
 
     Args:
@@ -232,6 +292,11 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         trim: cut each GP's data to its own distinct grids (default; one compilation per distinct
             size). ``False``: every GP keeps the padding to the largest goal, one compilation for
             all: cheaper for tiny runs (smoke tests), slower for long ones.
+        workers: GPs sampled at once in worker processes (``spawn``; 1: one after the other in
+            this process). Threads cannot do it: NumPyro's effect-handler stack is global and
+            tracing is not thread-safe. Each worker compiles its own samplers (JAX's persistent
+            compilation cache, when this process has one, is shared with them). A GP's draws
+            depend on its own key only, not on ``workers`` or the order (tested).
     """
     if chain_method not in CHAIN_METHODS:
         raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
@@ -245,30 +310,41 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     seconds = np.zeros((g_n, 2))
     posts, stats = [], []
     t_all = time.perf_counter()
-    samplers = {}  # one MCMC (one compilation) per trimmed data shape
-    with blas_one_thread():
-        for g in range(g_n):
-            row_p, row_s = [], []
-            for a in range(2):
-                t0 = time.perf_counter()
-                one = trim_one(data, g, a, trim)
-                shape = one.inputs.shape
-                if shape not in samplers:
-                    samplers[shape] = make_mcmc(
-                        mean_function=config.mean_function, jitter=config.jitter, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
-                        target_accept=target_accept, max_tree_depth=max_tree_depth,
-                        chain_method=chain_method, progress=progress,
-                    )
-                mcmc = run_one(samplers[shape], one, jax.random.fold_in(key, 2 * g + a))
-                p, s = _to_tree(mcmc, g, a, num_cells)
-                seconds[g, a] = time.perf_counter() - t0
-                if progress:
-                    print(f"goal {g} axis {AXES[a]}: {int(s['diverging'].sum())} divergences, "
-                          f"{seconds[g, a]:.1f} s", flush=True)
-                row_p.append(p)
-                row_s.append(s)
-            posts.append(xr.concat(row_p, dim="axis"))
-            stats.append(xr.concat(row_s, dim="axis"))
+    tasks = [(g, a) for g in range(g_n) for a in range(2)]
+    # the largest GPs first, so that the last to finish is a short one
+    order = sorted(tasks, key=lambda ga: -int(np.asarray(data.mask)[ga].sum()))
+    settings = dict(mean_function=config.mean_function, jitter=config.jitter, num_chains=num_chains,
+                    num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
+                    max_tree_depth=max_tree_depth, chain_method=chain_method)
+    jobs = [_GPJob(g, a, jax.tree.map(np.asarray, trim_one(data, g, a, trim)), _key_parts(jax.random.fold_in(key, 2 * g + a)),
+                   num_cells, settings, progress and workers <= 1) for g, a in order]
+    done = {}
+
+    def record(res):
+        done[(res.g, res.a)] = res
+        seconds[res.g, res.a] = res.seconds
+        if progress:
+            print(f"goal {res.g} axis {AXES[res.a]}: {int(res.stats['diverging'].sum())} divergences, "
+                  f"{res.seconds:.1f} s", flush=True)
+
+    if workers <= 1:
+        with blas_one_thread():
+            for job in jobs:
+                record(_sample_gp(job))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        from crowdgp import compile_cache
+
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                                 initializer=_init_worker, initargs=(compile_cache.active(),)) as pool:
+            for fut in as_completed([pool.submit(_sample_gp, job) for job in jobs]):
+                record(fut.result())
+    for g in range(g_n):
+        posts.append(xr.concat([done[(g, a)].posterior for a in range(2)], dim="axis"))
+        stats.append(xr.concat([done[(g, a)].stats for a in range(2)], dim="axis"))
     posterior = xr.concat(posts, dim="goal")
     if config.mean_function == "zero":
         posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
@@ -283,19 +359,22 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         wall_seconds=wall,
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
+        workers=workers,
     )
     return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall)
 
 
 def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None, num_warmup: int | None = None,
                  num_samples: int | None = None, target_accept: float | None = None, seed: int | None = None,
-                 chain_method: str = "sequential", progress: bool = True, trim: bool | None = None) -> NutsFit:
+                 chain_method: str = "sequential", progress: bool = True, trim: bool | None = None,
+                 workers: int = 1) -> NutsFit:
     """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`.
 
     Sampler settings default to the config's ``nuts_*`` fields (4 chains x (1000 + 1000), target
     acceptance 0.8, seed 0); an explicit argument overrides its field. ``trim=None``: trim each
     GP to its own grids when a chain has at least 200 iterations (cheaper gradients pay for the
-    extra compilations), else one compilation for all GPs (smoke runs).
+    extra compilations), else one compilation for all GPs (smoke runs). ``workers``: GPs sampled
+    at once in worker processes (:func:`fit_nuts`).
     """
     from crowdgp.models.features import pairs_by_goal, train_split
 
@@ -309,7 +388,7 @@ def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None,
                     num_samples=pick(num_samples, config.nuts_draws),
                     target_accept=pick(target_accept, config.nuts_target_accept),
                     max_tree_depth=config.nuts_max_tree_depth, chain_method=chain_method, progress=progress,
-                    trim=trim)
+                    trim=trim, workers=workers)
 
 
 @register("ours_nuts")

@@ -60,6 +60,17 @@ def test_nuts_recovers_known_hyperparameters(synthetic):
     assert np.all(np.isfinite(summ["sigma_n"].sel(summary="ess_bulk").values))
 
 
+def test_draws_do_not_depend_on_worker_processes():
+    """Each GP's sampler runs on its own key (fold_in of the GP's index): in this process or in
+    two workers, the same draws bit for bit (two GPs here, one per axis)."""
+    gd = synthetic_goal_data(seed=3, n=80)
+    kw = dict(key=jax.random.key(5), num_chains=1, num_warmup=30, num_samples=20)
+    one = fit_nuts(gd, Config(), workers=1, **kw).posterior["posterior"].to_dataset()
+    two = fit_nuts(gd, Config(), workers=2, **kw).posterior["posterior"].to_dataset()
+    for name in one.data_vars:
+        assert np.array_equal(one[name].values, two[name].values), name
+
+
 def test_arviz_conversion_has_named_dims_and_coords(synthetic):
     gd, nf = synthetic
     tree = nf.posterior
