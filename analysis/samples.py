@@ -37,7 +37,6 @@ from numpy.typing import NDArray
 
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
-from crowdgp.errors import ModelFileError
 from crowdgp.geometry import pixel_to_world
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene
@@ -161,20 +160,13 @@ def write_samples(path: str | Path, ds: xr.Dataset) -> None:
 
 def read_samples(path: str | Path) -> xr.Dataset:
     """Load ``samples.nc`` fully (clear error for a foreign, damaged or newer file)."""
+    from crowdgp.fileformat import check_header, check_present, read_netcdf
+
     path = Path(path)
-    try:
-        with xr.open_dataset(path, engine="h5netcdf") as handle:
-            ds = handle.load()
-    except (OSError, ValueError) as err:
-        raise ModelFileError(f"{path}: not a readable netCDF samples file ({err})") from err
-    if ds.attrs.get("format") != FORMAT:
-        raise ModelFileError(f"{path}: not a crowdgp samples file (format={ds.attrs.get('format')!r})")
-    if int(ds.attrs.get("format_version", -1)) != FORMAT_VERSION:
-        raise ModelFileError(f"{path}: samples format version {ds.attrs.get('format_version')}, "
-                             f"this crowdgp reads {FORMAT_VERSION}")
-    missing = {"samples_m", "truth_m", "truth_steps", "goal_posterior", "goal_true", *_KEYS} - set(ds.data_vars)
-    if missing:
-        raise ModelFileError(f"{path}: missing variables {sorted(missing)}")
+    ds = read_netcdf(path, "samples")
+    check_header(ds.attrs, path, what="samples", tag=("format", FORMAT), description="samples file",
+                 version=FORMAT_VERSION, advice="rerun crowdgp reproduce")
+    check_present(path, ds.data_vars, ("samples_m", "truth_m", "truth_steps", "goal_posterior", "goal_true", *_KEYS))
     return ds
 
 
@@ -338,5 +330,5 @@ def sample_metrics_markdown(rows: list) -> str:
         for m in methods:
             r = index.get((protocol, m, "goal_accuracy", 0))
             cells.append("–" if r is None else f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]")
-        lines += [f"| goal_accuracy | t0 | " + " | ".join(cells) + " |", ""]
+        lines += ["| goal_accuracy | t0 | " + " | ".join(cells) + " |", ""]
     return "\n".join(lines)

@@ -18,6 +18,8 @@ import xarray as xr
 
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
+from crowdgp import fileformat
+from crowdgp.fileformat import check_checksum, check_header, read_netcdf
 from crowdgp.errors import ConfigError, ModelFileError
 from crowdgp.inference.map_fit import AXES, InteractionFit
 from crowdgp.models.gp import Collapsed, Hyper
@@ -133,15 +135,8 @@ _ATTRS = ("mean_function", "prior", "data_sha256", "code_version")
 
 
 def format_version(attrs, path: Path, what: str, advice: str, expected: int = FORMAT_VERSION) -> int:
-    """The ``format_version`` attribute as an int; a clear error if it is missing or not one."""
-    value = attrs.get("format_version")
-    value = value.item() if isinstance(value, np.generic) else value
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        return int(value)
-    raise ModelFileError(
-        f"{path}: {what} format version {value!r} is not an integer, this crowdgp reads version "
-        f"{expected}; {advice}"
-    )
+    """:func:`crowdgp.fileformat.format_version` (model files' version by default)."""
+    return fileformat.format_version(attrs, path, what, advice, expected)
 
 
 def _validate(ds: xr.Dataset, path: Path) -> None:
@@ -188,23 +183,10 @@ def _validate(ds: xr.Dataset, path: Path) -> None:
 def load_model(path: str | Path) -> LoadedModel:
     """Read a model file; a clear :class:`ModelFileError` if it is not a whole crowdgp model."""
     path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(f"{path}: model file does not exist")
-    try:
-        with xr.open_dataset(path, engine="h5netcdf") as handle:
-            ds = handle.load()
-    except Exception as exc:  # h5py/xarray raise many types for a broken file
-        raise ModelFileError(f"{path}: not a readable netCDF model file ({type(exc).__name__}: {exc})") from None
-    if ds.attrs.get("kind") != KIND:
-        raise ModelFileError(f"{path}: not a crowdgp interaction model (kind={ds.attrs.get('kind')!r})")
-    version = format_version(ds.attrs, path, "model", "refit it")
-    if version != FORMAT_VERSION:
-        raise ModelFileError(
-            f"{path}: model format version {version}, this crowdgp reads version {FORMAT_VERSION}; refit it"
-        )
-    stored = ds.attrs.get("content_sha256")
-    if stored != content_hash(ds):
-        raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
+    ds = read_netcdf(path, "model")
+    check_header(ds.attrs, path, what="model", tag=("kind", KIND), description="interaction model",
+                 version=FORMAT_VERSION, advice="refit it")
+    check_checksum(ds.attrs, path, lambda: content_hash(ds))
     try:
         config = Config.from_json(ds.attrs["config"])
     except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:

@@ -28,9 +28,9 @@ import xarray as xr
 
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
+from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf
 from crowdgp.errors import ConfigError, ModelFileError
 from crowdgp.inference.map_fit import InteractionFit
-from crowdgp.modelfile import format_version as _format_version
 from crowdgp.models.gp import Hyper
 from crowdgp.provenance import stamp
 
@@ -138,24 +138,11 @@ def load_posterior(path: str | Path) -> LoadedPosterior:
     from crowdgp.inference.nuts_fit import median_fit
 
     path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(f"{path}: posterior file does not exist")
-    try:
-        with xr.open_datatree(path, engine="h5netcdf") as handle:
-            tree = handle.load()
-    except Exception as exc:  # h5py/xarray raise many types for a broken file
-        raise ModelFileError(f"{path}: not a readable netCDF posterior file ({type(exc).__name__}: {exc})") from None
-    if tree.attrs.get("kind") != KIND:
-        raise ModelFileError(f"{path}: not a crowdgp interaction posterior (kind={tree.attrs.get('kind')!r})")
-    version = _format_version(tree.attrs, path, "posterior", "sample it again", FORMAT_VERSION)
-    if version != FORMAT_VERSION:
-        raise ModelFileError(f"{path}: posterior format version {version}, this crowdgp reads "
-                             f"version {FORMAT_VERSION}; sample it again")
-    missing = [g for g in ("posterior", "sample_stats", "constant_data") if g not in tree.children]
-    if missing:
-        raise ModelFileError(f"{path}: missing groups {missing}")
-    if tree.attrs.get("content_sha256") != content_hash(tree):
-        raise ModelFileError(f"{path}: content checksum mismatch: the file was modified or damaged")
+    tree = read_netcdf(path, "posterior", tree=True)
+    check_header(tree.attrs, path, what="posterior", tag=("kind", KIND), description="interaction posterior",
+                 version=FORMAT_VERSION, advice="sample it again")
+    check_present(path, tree.children, ("posterior", "sample_stats", "constant_data"), "groups")
+    check_checksum(tree.attrs, path, lambda: content_hash(tree))
     try:
         config = Config.from_json(tree.attrs["config"])
     except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:

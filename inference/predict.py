@@ -155,26 +155,13 @@ def load_forecast(path) -> xr.Dataset:
     whole, unmodified crowdgp forecast of this format version."""
     from pathlib import Path
 
-    from crowdgp.errors import ModelFileError
+    from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf
     from crowdgp.modelfile import content_hash
 
     path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(f"{path}: forecast file does not exist")
-    try:
-        with xr.open_dataset(path, engine="h5netcdf") as handle:
-            ds = handle.load()
-    except (OSError, ValueError) as err:
-        raise ModelFileError(f"{path}: not a readable netCDF forecast ({err})") from err
-    if ds.attrs.get("format") != FORECAST_FORMAT:
-        raise ModelFileError(f"{path}: not a crowdgp forecast (format={ds.attrs.get('format')!r})")
-    version = ds.attrs.get("format_version")
-    version = version.item() if isinstance(version, np.generic) else version
-    if not isinstance(version, int) or version != FORECAST_VERSION:
-        raise ModelFileError(f"{path}: forecast format version {version!r}, this crowdgp reads {FORECAST_VERSION}")
-    missing = [v for v in _FORECAST_VARS if v not in ds.data_vars]
-    if missing:
-        raise ModelFileError(f"{path}: missing variables {missing}")
-    if ds.attrs.get("content_sha256") != content_hash(ds):
-        raise ModelFileError(f"{path}: content checksum mismatch (the file was modified or damaged)")
+    ds = read_netcdf(path, "forecast")
+    check_header(ds.attrs, path, what="forecast", tag=("format", FORECAST_FORMAT), description="forecast",
+                 version=FORECAST_VERSION, advice="predict again")
+    check_present(path, ds.data_vars, _FORECAST_VARS)
+    check_checksum(ds.attrs, path, lambda: content_hash(ds))
     return ds

@@ -1,0 +1,81 @@
+"""The checks every crowdgp netCDF reader makes before it trusts a file.
+
+Model (``model.nc``), posterior (``posterior.nc``), samples (``samples.nc``) and forecast files
+share one prologue: the file exists and is whole netCDF, it carries crowdgp's tag (``kind`` or
+``format``) and an integer ``format_version`` equal to the one this code reads, the variables or
+groups it needs are there and, where the format has one, the content checksum matches. Each
+failure is a :class:`~crowdgp.errors.ModelFileError` naming the file and the problem, and says
+what to do (refit, sample again, rerun).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from crowdgp.errors import ModelFileError
+
+
+def read_netcdf(path: str | Path, what: str, *, tree: bool = False) -> xr.Dataset | xr.DataTree:
+    """The whole file loaded into memory (a ``DataTree`` with ``tree=True``).
+
+    Raises:
+        ModelFileError: the file does not exist or is not readable netCDF.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: {what} file does not exist")
+    try:
+        if tree:
+            with xr.open_datatree(path, engine="h5netcdf") as handle:
+                return handle.load()
+        with xr.open_dataset(path, engine="h5netcdf") as handle:
+            return handle.load()
+    except Exception as exc:  # h5py/xarray raise many types for a broken file
+        raise ModelFileError(f"{path}: not a readable netCDF {what} file ({type(exc).__name__}: {exc})") from None
+
+
+def format_version(attrs, path: Path, what: str, advice: str, expected: int) -> int:
+    """The ``format_version`` attribute as an int; a clear error if it is missing or not one."""
+    value = attrs.get("format_version")
+    value = value.item() if isinstance(value, np.generic) else value
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return int(value)
+    raise ModelFileError(
+        f"{path}: {what} format version {value!r} is not an integer, this crowdgp reads version "
+        f"{expected}; {advice}"
+    )
+
+
+def check_header(attrs, path: str | Path, *, what: str, tag: tuple[str, str], description: str,
+                 version: int, advice: str) -> None:
+    """The tag attribute (``tag = (name, value)``) and the format version.
+
+    Raises:
+        ModelFileError: ``not a crowdgp <description> (<name>=...)``, or a version other than
+            ``version`` (``<what> format version V, this crowdgp reads version W; <advice>``).
+    """
+    path = Path(path)
+    name, value = tag
+    if attrs.get(name) != value:
+        raise ModelFileError(f"{path}: not a crowdgp {description} ({name}={attrs.get(name)!r})")
+    found = format_version(attrs, path, what, advice, version)
+    if found != version:
+        raise ModelFileError(f"{path}: {what} format version {found}, this crowdgp reads version {version}; {advice}")
+
+
+def check_present(path: str | Path, have: Iterable[str], need: Iterable[str], kind: str = "variables") -> None:
+    """Every name of ``need`` is in ``have``; else ``missing <kind> [...]``."""
+    have = set(have)
+    missing = [n for n in need if n not in have]
+    if missing:
+        raise ModelFileError(f"{Path(path)}: missing {kind} {missing}")
+
+
+def check_checksum(attrs, path: str | Path, digest: Callable[[], str]) -> None:
+    """The stored ``content_sha256`` equals ``digest()`` (computed only when the file has one)."""
+    if attrs.get("content_sha256") != digest():
+        raise ModelFileError(f"{Path(path)}: content checksum mismatch: the file was modified or damaged")
