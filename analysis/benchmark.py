@@ -16,6 +16,11 @@ tested against its slow reference in the test suite.
   No reference (``reference`` null).
 - Scaling (not a target): prediction time against N, S and H (:func:`prediction_scaling`), a table
   in ``benchmarks.md`` and ``prediction_scaling.png``.
+- Training-set size (not a target, ``training=True``, off by default: minutes): MAP fit time
+  against the number of training pedestrians and the errors of ``ours`` by time folds
+  (:mod:`crowdgp.analysis.benchmark_training`); ``fit_time_scaling`` and ``training_size_errors``
+  in ``benchmarks.json``, two sections in ``benchmarks.md``, ``fit_time_scaling.csv``,
+  ``training_size_errors.csv`` and ``training_scaling.png``.
 
 ``run_benchmarks`` runs :data:`BENCHES` in order (each ``fn(ctx) -> result dict``) and then the
 scaling study; another target is one more function in that list.
@@ -340,7 +345,7 @@ BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_reproduce]
 
 def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int = 5, quick: bool = False,
                    benches=None, scaling: bool = True, scaling_grid: dict | None = None,
-                   nuts_posterior: str | Path | None = None) -> dict:
+                   nuts_posterior: str | Path | None = None, training: bool = False) -> dict:
     from crowdgp.inference.training import train
 
     out_dir = Path(out_dir)
@@ -351,6 +356,12 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                                     grid=scaling_grid) if scaling else []
     report = {"machine": machine(), "versions": package_versions(), "repeats": repeats,
               "quick": quick, "results": results, "prediction_scaling": scale_rows}
+    if training:
+        from crowdgp.analysis.benchmark_training import training_study
+
+        fit_study, size_errors = training_study(scene, config, repeats=repeats, quick=quick)
+        report["fit_time_scaling"] = fit_study._asdict()
+        report["training_size_errors"] = size_errors._asdict()
     write_text(out_dir / "benchmarks.json", json.dumps(report, indent=2) + "\n")
     lines = ["# Benchmarks", "", f"Machine: {report['machine']['cores']} cores, {report['machine']['cpu']}.",
              f"Repetitions: {repeats} (reference: fewer where slow). Medians after compilation.", "",
@@ -401,6 +412,11 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                          f"{1e3 * r['median_s']:.3g} [{1e3 * r['min_s']:.3g}, {1e3 * r['max_s']:.3g}] | "
                          f"{r['first_call_s']:.2f} |")
         lines += ["", "![prediction scaling](prediction_scaling.png)"]
+    if training:
+        from crowdgp.analysis.benchmark_training import training_markdown, write_training_outputs
+
+        paths = write_training_outputs(out_dir, fit_study, size_errors)
+        lines += [""] + training_markdown(fit_study, size_errors, figure=paths["figure"].name)
     write_text(out_dir / "benchmarks.md", "\n".join(lines) + "\n")
     return report
 

@@ -239,6 +239,9 @@ def _benchmark_args(p):
     p.add_argument("--only", nargs="+", choices=("map_fit", "nuts", "predict", "reproduce"),
                    help="run only these targets (default: all)")
     p.add_argument("--no-scaling", action="store_true", help="skip the prediction scaling study")
+    p.add_argument("--training-scaling", action="store_true",
+                   help="also time the MAP fit against the number of training pedestrians and measure the "
+                        "errors against it by time folds (minutes; with --quick: 40 and 80 pedestrians, k = 2)")
     p.add_argument("--repeats", type=int, default=5)
 
 

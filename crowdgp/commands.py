@@ -87,10 +87,21 @@ def cmd_benchmark(args) -> int:
 
     benches = None if not args.only else [b for b in BENCHES if b.__name__.removeprefix("_bench_") in args.only]
     report = run_benchmarks(scene, config, args.out, repeats=repeats, quick=args.quick,
-                            nuts_posterior=args.nuts_posterior, benches=benches, scaling=not args.no_scaling)
+                            nuts_posterior=args.nuts_posterior, benches=benches, scaling=not args.no_scaling,
+                            training=args.training_scaling)
     for r in report["results"]:
         ratio = "" if r["ratio"] is None else f", {r['ratio']:.1f}x vs reference"
         print(f"{r['name']}: {r['crowdgp_median_s']:.4g} s median{ratio}; target {r['target']}: "
               f"{'met' if r['met'] else 'not met'}")
+    if "fit_time_scaling" in report:
+        from crowdgp.analysis.benchmark_training import (
+            FitTimeStudy,
+            TrainingErrors,
+            error_sentence,
+            fit_time_sentence,
+        )
+
+        print(fit_time_sentence(FitTimeStudy(**report["fit_time_scaling"])))
+        print(error_sentence(TrainingErrors(**report["training_size_errors"])))
     print(f"written to {args.out}")
     return 0

@@ -93,6 +93,33 @@ def check_fit(fit: InteractionFit) -> None:
             )
 
 
+def fit_pedestrians(
+    scene: Scene, config: Config, train_ids: np.ndarray, *, threads: int | None = None
+) -> tuple[InteractionFit, GoalData]:
+    """MAP fit of the 2G GPs on the pairs of the given pedestrians, checked before and after.
+
+    Args:
+        scene: the scene. config: model options. train_ids: ``(n,)`` ids of the training
+            pedestrians (any subset of the scene: the paper's first ``num_train``, or a time fold's
+            training pool, :mod:`crowdgp.analysis.benchmark_training`).
+        threads: L-BFGS-B runs at once (:func:`~crowdgp.inference.map_fit.fit_map`; default the
+            CPU count; the fit does not depend on it).
+
+    Returns:
+        the fit and the pairs by true goal it was fitted on.
+
+    Raises:
+        CrowdGPError: JAX in float32 mode, or a non-finite fit (:func:`check_fit`).
+        DataError: a goal without training pairs, or unusable pairs (:func:`check_goal_data`).
+    """
+    require_x64()
+    goal_data = pairs_by_goal(scene, config, np.asarray(train_ids))
+    check_goal_data(goal_data, config, scene.source / "obsmat.txt")
+    fit = fit_map(goal_data, config, threads=threads)
+    check_fit(fit)
+    return fit, goal_data
+
+
 def train(scene: Scene, config: Config) -> Trained:
     """Train on the first ``config.num_train`` pedestrians (the paper's protocol).
 
@@ -102,8 +129,5 @@ def train(scene: Scene, config: Config) -> Trained:
     """
     require_x64()
     split = train_split(scene, config.num_train)
-    goal_data = pairs_by_goal(scene, config, split.train_ids)
-    check_goal_data(goal_data, config, scene.source / "obsmat.txt")
-    fit = fit_map(goal_data, config)
-    check_fit(fit)
+    fit, goal_data = fit_pedestrians(scene, config, split.train_ids)
     return Trained(fit, split, goal_data)
