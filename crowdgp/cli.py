@@ -37,6 +37,15 @@ def _load_config(args: argparse.Namespace) -> Config:
     return config
 
 
+def _jobs(args) -> int:
+    """``--jobs`` (worker processes), default the CPU count capped at 4 (memory: a worker holds
+    its own compiled programs, 0.5-3 GB)."""
+    jobs = args.jobs if getattr(args, "jobs", None) is not None else min(os.cpu_count() or 1, 4)
+    if jobs < 1:
+        raise CrowdGPError(f"--jobs must be at least 1, got {jobs}")
+    return jobs
+
+
 def _scene(args, config):
     from crowdgp.datapaths import locate_scene
     from crowdgp.scene import read_scene
@@ -132,7 +141,7 @@ def _fit_nuts(args, scene, config) -> int:
     print(f"NUTS for {2 * scene.num_goals} GPs ({config.mean_function} mean, weak priors): {config.nuts_chains} "
           f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "
           f"target acceptance {config.nuts_target_accept}", flush=True)
-    nf = run_nuts_fit(scene, config, progress=not args.no_progress)
+    nf = run_nuts_fit(scene, config, progress=not args.no_progress, workers=_jobs(args))
     out = Path(args.out if args.out != "model.nc" else "posterior.nc")
     save_posterior(out, nf.posterior, config, scene.data_hash, scene.destinations_px)
     print(f"sampling time: {nf.wall_seconds:.1f} s (compilation included); posterior written to {out}")
@@ -179,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--draws", type=int, help="NUTS kept draws per chain (config nuts_draws, 1000)")
     fit.add_argument("--target-accept", type=float, help="NUTS target acceptance (config nuts_target_accept, 0.8)")
     fit.add_argument("--seed", type=int, help="NUTS seed (config nuts_seed, 0)")
+    fit.add_argument("--jobs", type=int, default=None, metavar="N",
+                     help="NUTS: GPs sampled at once in worker processes (default: the CPU count, at most 4; "
+                          "1: one after the other). The draws do not depend on it")
     fit.add_argument("--no-progress", action="store_true", help="no NUTS progress bar")
     fit.set_defaults(func=cmd_fit)
 

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import jax
 
-from crowdgp.cli import _load_config, _scene
+from crowdgp.cli import _jobs, _load_config, _scene
 from crowdgp.errors import CrowdGPError, ModelFileError
 from crowdgp.provenance import stamp
 
@@ -67,9 +66,7 @@ def cmd_reproduce(args) -> int:
 
     config = _load_config(args)
     scene = _scene(args, config)
-    jobs = args.jobs if args.jobs is not None else min(os.cpu_count() or 1, 4)
-    if jobs < 1:
-        raise CrowdGPError(f"--jobs must be at least 1, got {jobs}")
+    jobs = _jobs(args)
     run = reproduce(scene, config, args.out, methods=args.methods or DEFAULT_METHODS,
                     protocols=args.protocols, progress=not args.no_progress, inference=args.inference,
                     posterior=args.posterior, resume=not args.no_resume, jobs=jobs)
