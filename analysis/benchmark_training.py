@@ -277,37 +277,12 @@ def fold_frames(scene: Scene, fold: TimeFold, max_horizon: int, stride: int) -> 
 
 
 def evaluate_frames(scene: Scene, predictor, config: Config, frame_indices: Sequence[int]):
-    """``(rows, scored pairs)`` of the ``full`` protocol at the given frame indices.
+    """``(rows, scored pairs)`` of the ``full`` protocol at the given frame indices
+    (:func:`crowdgp.analysis.evaluate.evaluate_full` on other frames: the same crowd, keys,
+    horizons, truth and rows)."""
+    from crowdgp.analysis.evaluate import evaluate_full
 
-    The loop of :func:`crowdgp.analysis.evaluate.evaluate_full` on other frames (that function
-    evaluates the paper's test part only): the same crowd (:func:`observe_crowd`), keys, horizons,
-    truth and rows, through the same helpers.
-    """
-    from crowdgp.analysis.evaluate import (
-        MISSING,
-        _Collector,
-        _predict_horizons,
-        future_px,
-        prediction_key,
-    )
-    from crowdgp.inference.crowd import observe_crowd
-
-    hmax = config.max_horizon
-    acc = _Collector()
-    for fi in frame_indices:
-        fi = int(fi)
-        t0 = int(scene.frames[fi])
-        crowd = observe_crowd(scene, t0)
-        key = prediction_key(config.predict_seed, predictor.name, "full", MISSING, MISSING, t0)
-        cols = [scene.ped_index(int(a)) for a in crowd.agent_ids]
-        truth_len = [len(future_px(scene, c, fi, hmax)) for c in cols]
-        means, _ = _predict_horizons(predictor, crowd, config.horizons, key)
-        for h, mean in means.items():
-            for i, (aid, col, m) in enumerate(zip(crowd.agent_ids, cols, truth_len)):
-                if m:
-                    acc.add(h, MISSING, MISSING, int(aid), t0, mean[:, i], fi, col, min(h, m))
-        acc.pairs += sum(1 for m in truth_len if m)
-    return acc.rows("full", predictor.name, scene), acc.pairs
+    return evaluate_full(scene, predictor, config, progress=False, frame_indices=frame_indices)
 
 
 # --- errors against training size ---------------------------------------------------------------

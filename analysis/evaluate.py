@@ -314,12 +314,19 @@ def full_frames(scene: Scene, config: Config) -> NDArray[np.int64]:
 
 def evaluate_full(
     scene: Scene, predictor: Predictor, config: Config, *, progress: bool = True,
-    sink: PredictionSink | None = None,
+    sink: PredictionSink | None = None, frame_indices: Sequence[int] | None = None,
 ) -> tuple[Rows, int]:
-    """Rows of the ``full`` protocol for one method and the number of scored pairs."""
+    """Rows of the ``full`` protocol for one method and the number of scored pairs.
+
+    ``frame_indices``: the prediction frames (indices into ``scene.frames``); default
+    :func:`full_frames`, the test part (other frames: the time folds of
+    :mod:`crowdgp.analysis.benchmark_training`).
+    """
     hmax = config.max_horizon
     acc = _Collector()
-    for fi in tqdm(full_frames(scene, config), desc=f"full:{predictor.name}", disable=not progress):
+    frames = full_frames(scene, config) if frame_indices is None else frame_indices
+    for fi in tqdm(frames, desc=f"full:{predictor.name}", disable=not progress):
+        fi = int(fi)
         t0 = int(scene.frames[fi])
         crowd = observe_crowd(scene, t0)
         key = prediction_key(config.predict_seed, predictor.name, "full", MISSING, MISSING, t0)
