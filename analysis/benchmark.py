@@ -379,6 +379,10 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
             extra.append(f"full run ({f['source']}): {f['num_chains']} x ({f['num_warmup']} + {f['num_draws']}), "
                          f"{f['wall_seconds']:.0f} s, max R-hat {f['max_rhat']:.4f}, min ESS bulk {f['min_ess_bulk']:.0f}, "
                          f"{f['divergences']} divergences")
+            if f.get("per_gp"):
+                extra.append(f"{f['workers']} worker processes; per GP (goal/axis: s, min ESS bulk, ESS/s): "
+                             + ", ".join(f"{r['goal']}/{r['axis']}: {r['seconds']:.0f} s, {r['min_ess_bulk']:.0f}, "
+                                         f"{r['ess_per_s']:.1f}" for r in f["per_gp"]))
             extra.append(f"ESS/s on goal {e['goal']} x ({e['pairs']} pairs, {e['distinct']} distinct grids; "
                          f"{e['num_chains']} x ({e['num_warmup']} + {e['num_samples']}), compilation included): "
                          f"collapsed {e['collapsed_ess_per_s']:.2f}, dense {e['dense_ess_per_s']:.3f}")

@@ -107,7 +107,19 @@ def full_run_summary(tree) -> dict:
     names = [n for n in ("sigma_f", "sigma_n", "mean", "lengthscale") if n in post]
     rhat = arviz_stats.rhat(post[names])
     ess = arviz_stats.ess(post[names], method="bulk")
+    per_gp = []
+    gp_seconds = tree.attrs.get("gp_seconds")
+    if gp_seconds is not None:  # effective samples per second of each GP's own sampler
+        seconds = np.asarray(gp_seconds, dtype=np.float64).reshape(post.sizes["goal"], post.sizes["axis"])
+        for g in range(seconds.shape[0]):
+            for a, axis in enumerate(post["axis"].values.tolist()):
+                worst = min(float(np.nanmin(ess[n].isel(goal=g, axis=a).values)) for n in names)
+                per_gp.append({"goal": g, "axis": str(axis), "seconds": float(seconds[g, a]),
+                               "min_ess_bulk": worst, "ess_per_s": worst / float(seconds[g, a]),
+                               "divergences": int(tree["sample_stats"]["diverging"].isel(goal=g, axis=a).sum())})
     return {
+        "per_gp": per_gp,
+        "workers": int(tree.attrs.get("workers", 1)),
         "wall_seconds": float(tree.attrs.get("wall_seconds", float("nan"))),
         "num_chains": int(post.sizes["chain"]), "num_draws": int(post.sizes["draw"]),
         "num_warmup": int(tree.attrs.get("num_warmup", -1)),

@@ -356,7 +356,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     wall = time.perf_counter() - t_all
     tree.attrs.update(
         inference="NUTS (numpyro), one sampler per GP", mean_function=config.mean_function, prior="weak",
-        wall_seconds=wall,
+        wall_seconds=wall, gp_seconds=np.ravel(seconds),  # (goal, axis) row-major, compilation included
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
         workers=workers,

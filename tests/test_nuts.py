@@ -236,7 +236,8 @@ def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
 
     out = tmp_path / "posterior.nc"
     rc = main(["fit", "--inference", "nuts", "--data", str(eth_dir), "--out", str(out), "--reports",
-               str(tmp_path), "--quick", "--chains", "1", "--warmup", "20", "--draws", "20", "--no-progress"])
+               str(tmp_path), "--quick", "--chains", "1", "--warmup", "20", "--draws", "20", "--no-progress",
+               "--jobs", "1"])  # worker processes: test_draws_do_not_depend_on_worker_processes
     printed = capsys.readouterr().out
     assert rc == 0 and "posterior written to" in printed and "WARNING" in printed
     loaded = load_posterior(out)
@@ -253,3 +254,21 @@ def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
         assert f.is_file() and f.stat().st_size > 0, name
     # the median fit is usable as a MAP-shaped model
     assert median_fit(loaded.tree).hyper.lengthscale.shape == (4, 2, 16)
+
+
+def test_posterior_keeps_each_gps_sampling_time_and_the_benchmark_reads_it(synthetic, tmp_path):
+    """``gp_seconds`` (goal, axis) survives the posterior file; the benchmark's full-run summary
+    turns it into effective samples per second per GP."""
+    from crowdgp.analysis.benchmark_nuts import full_run_summary
+    from crowdgp.posteriorfile import load_posterior, save_posterior
+
+    _, nf = synthetic
+    path = save_posterior(tmp_path / "p.nc", nf.posterior, Config(), "ab" * 32)
+    tree = load_posterior(path).tree
+    np.testing.assert_allclose(np.asarray(tree.attrs["gp_seconds"]), np.ravel(nf.seconds))
+    summary = full_run_summary(tree)
+    assert [(r["goal"], r["axis"]) for r in summary["per_gp"]] == [(0, "x"), (0, "y")]
+    for r, seconds in zip(summary["per_gp"], np.ravel(nf.seconds)):
+        assert r["seconds"] == seconds > 0 and r["min_ess_bulk"] > 0
+        assert r["ess_per_s"] == pytest.approx(r["min_ess_bulk"] / seconds)
+    assert summary["min_ess_bulk"] == pytest.approx(min(r["min_ess_bulk"] for r in summary["per_gp"]))
