@@ -113,7 +113,8 @@ def full_run_summary(tree) -> dict:
         seconds = np.asarray(gp_seconds, dtype=np.float64).reshape(post.sizes["goal"], post.sizes["axis"])
         for g in range(seconds.shape[0]):
             for a, axis in enumerate(post["axis"].values.tolist()):
-                worst = min(float(np.nanmin(ess[n].isel(goal=g, axis=a).values)) for n in names)
+                vals = np.concatenate([np.ravel(ess[n].isel(goal=g, axis=a).values) for n in names])
+                worst = float(np.min(vals[np.isfinite(vals)])) if np.isfinite(vals).any() else float("nan")
                 per_gp.append({"goal": g, "axis": str(axis), "seconds": float(seconds[g, a]),
                                "min_ess_bulk": worst, "ess_per_s": worst / float(seconds[g, a]),
                                "divergences": int(tree["sample_stats"]["diverging"].isel(goal=g, axis=a).sum())})
