@@ -99,6 +99,12 @@ def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200,
     return out
 
 
+def _finite(ds, names) -> np.ndarray:
+    """Every finite value of ``ds[n]`` for ``n`` in ``names`` (a constant site has NaN R-hat/ESS)."""
+    vals = np.concatenate([np.ravel(ds[n].values) for n in names])
+    return vals[np.isfinite(vals)] if np.isfinite(vals).any() else np.array([np.nan])
+
+
 def full_run_summary(tree) -> dict:
     """Wall time, worst R-hat, smallest bulk ESS and divergences of a full NUTS posterior."""
     import arviz_stats
@@ -113,8 +119,7 @@ def full_run_summary(tree) -> dict:
         seconds = np.asarray(gp_seconds, dtype=np.float64).reshape(post.sizes["goal"], post.sizes["axis"])
         for g in range(seconds.shape[0]):
             for a, axis in enumerate(post["axis"].values.tolist()):
-                vals = np.concatenate([np.ravel(ess[n].isel(goal=g, axis=a).values) for n in names])
-                worst = float(np.min(vals[np.isfinite(vals)])) if np.isfinite(vals).any() else float("nan")
+                worst = float(np.min(_finite(ess.isel(goal=g, axis=a), names)))
                 per_gp.append({"goal": g, "axis": str(axis), "seconds": float(seconds[g, a]),
                                "min_ess_bulk": worst, "ess_per_s": worst / float(seconds[g, a]),
                                "divergences": int(tree["sample_stats"]["diverging"].isel(goal=g, axis=a).sum())})
@@ -124,8 +129,8 @@ def full_run_summary(tree) -> dict:
         "wall_seconds": float(tree.attrs.get("wall_seconds", float("nan"))),
         "num_chains": int(post.sizes["chain"]), "num_draws": int(post.sizes["draw"]),
         "num_warmup": int(tree.attrs.get("num_warmup", -1)),
-        "max_rhat": float(max(float(np.nanmax(rhat[n].values)) for n in names)),
-        "min_ess_bulk": float(min(float(np.nanmin(ess[n].values)) for n in names)),
+        "max_rhat": float(np.max(_finite(rhat, names))),
+        "min_ess_bulk": float(np.min(_finite(ess, names))),
         "divergences": int(tree["sample_stats"]["diverging"].sum()),
     }
 
