@@ -167,3 +167,19 @@ def bench_nuts(scene, config, *, quick: bool = False, posterior: str | Path | No
         "ess_per_second": ratio,
         "repetitions": 1,
     }
+
+
+def per_gp_markdown(summary: dict, *, source: str) -> str:
+    """A markdown table of :func:`full_run_summary`'s ``per_gp`` rows (effective samples per second
+    of each GP's sampler), with the run's totals."""
+    lines = ["# NUTS: effective samples per second per GP", "",
+             f"Source: {source}. {summary['num_chains']} chains x ({summary['num_warmup']} + {summary['num_draws']}) "
+             f"per GP, {summary['workers']} worker process(es), {summary['wall_seconds']:.1f} s wall in all; max R-hat "
+             f"{summary['max_rhat']:.4f}, min ESS bulk {summary['min_ess_bulk']:.0f}, {summary['divergences']} divergences. "
+             "Seconds per GP include its compilation (or its load from the compilation cache); min ESS bulk is over "
+             "every site of that GP.", "",
+             "| goal | axis | seconds | min ESS bulk | ESS/s | divergences |", "|---:|---|---:|---:|---:|---:|"]
+    for r in summary["per_gp"]:
+        lines.append(f"| {r['goal']} | {r['axis']} | {r['seconds']:.1f} | {r['min_ess_bulk']:.0f} | "
+                     f"{r['ess_per_s']:.1f} | {r['divergences']} |")
+    return "\n".join(lines) + "\n"

@@ -272,3 +272,17 @@ def test_posterior_keeps_each_gps_sampling_time_and_the_benchmark_reads_it(synth
         assert r["seconds"] == seconds > 0 and r["min_ess_bulk"] > 0
         assert r["ess_per_s"] == pytest.approx(r["min_ess_bulk"] / seconds)
     assert summary["min_ess_bulk"] == pytest.approx(min(r["min_ess_bulk"] for r in summary["per_gp"]))
+
+
+def test_per_gp_markdown_lists_every_gp(synthetic, tmp_path):
+    from crowdgp.analysis.benchmark_nuts import full_run_summary, per_gp_markdown
+    from crowdgp.posteriorfile import load_posterior, save_posterior
+
+    _, nf = synthetic
+    tree = load_posterior(save_posterior(tmp_path / "p.nc", nf.posterior, Config(), "ab" * 32)).tree
+    summary = full_run_summary(tree)
+    md = per_gp_markdown(summary, source="test")
+    rows = [line for line in md.splitlines() if line.startswith("| 0 |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["x", "y"]
+    for row, r in zip(rows, summary["per_gp"]):
+        assert f"| {r['ess_per_s']:.1f} |" in row
