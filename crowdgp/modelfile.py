@@ -18,7 +18,6 @@ import xarray as xr
 
 from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
-from crowdgp import fileformat
 from crowdgp.fileformat import check_checksum, check_header, read_netcdf
 from crowdgp.errors import ConfigError, ModelFileError
 from crowdgp.inference.map_fit import AXES, InteractionFit
@@ -132,11 +131,6 @@ _DIMS = {
     "goal_y_px": ("goal",),
 }
 _ATTRS = ("mean_function", "prior", "data_sha256", "code_version")
-
-
-def format_version(attrs, path: Path, what: str, advice: str, expected: int = FORMAT_VERSION) -> int:
-    """:func:`crowdgp.fileformat.format_version` (model files' version by default)."""
-    return fileformat.format_version(attrs, path, what, advice, expected)
 
 
 def _validate(ds: xr.Dataset, path: Path) -> None:
