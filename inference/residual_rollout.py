@@ -47,7 +47,6 @@ from crowdgp.models.residual_model import (
     DTCPredictor,
     ResidualOptions,
     assemble_input,
-    dtc_mean,
     dtc_predict,
     dtc_predict_one,
     heading,
@@ -318,7 +317,7 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
         others = jnp.broadcast_to(pos[:, None], pos.shape[:2] + pos.shape[1:])  # (S, N, N, 2)
         grid = heading_grid(pos, h, nn, others, neighbours, grid_size, window_px)
         x = assemble_input(grid, pos, vel, gp, h, nn, opts)  # (S, N, D)
-        mu = dtc_mean(pred, x.reshape(-1, x.shape[-1])).reshape(pos.shape)
+        mu = dtc_predict(pred, x.reshape(-1, x.shape[-1]))[0].reshape(pos.shape)  # jit drops the variance
         c = mu[..., :1] * h + mu[..., 1:] * nn
         return jnp.stack([jnp.sum(c * h0, axis=-1), jnp.sum(c * n0, axis=-1)], axis=-1)
 

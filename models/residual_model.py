@@ -348,15 +348,3 @@ def dtc_predict(pred: DTCPredictor, x_star: ArrayLike) -> tuple[Array, Array]:
 
     h = pred.hyper
     return jax.vmap(one, out_axes=-1)(h.sigma_f, h.lengthscale, h.mean, pred.a, pred.b)
-
-
-def dtc_mean(pred: DTCPredictor, x_star: ArrayLike) -> Array:
-    """Latent means ``(B, 2)`` of both GPs at ``B`` inputs ``(B, D)``: the mean of
-    :func:`dtc_predict_one` as one kernel matrix per GP (no variance)."""
-    x_star = jnp.asarray(x_star)
-
-    def one(sf, ls, mu, a):
-        return mu + se_ard_matrix(x_star, pred.z, sf, ls) @ a
-
-    h = pred.hyper
-    return jax.vmap(one, out_axes=-1)(h.sigma_f, h.lengthscale, h.mean, pred.a)
