@@ -71,14 +71,20 @@ def _cell_onehots(positions: Array, present: Array, grid_size: int, window_px: f
     runs as one small batched matrix product (tested equal to :func:`occupancy_grid`).
     """
     k = positions.shape[-2]
-    cell = window_px / grid_size
     offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
-    ab = jnp.floor((offset + window_px / 2.0) / cell)
     valid = present[..., :, None] & present[..., None, :] & ~jnp.eye(k, dtype=bool)
-    valid = valid & jnp.all(jnp.isfinite(offset), axis=-1)
-    cells = jnp.arange(grid_size, dtype=positions.dtype)
-    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(positions.dtype)
-    ob = (ab[..., 1, None] == cells).astype(positions.dtype)
+    return offset_onehots(offset, valid & jnp.all(jnp.isfinite(offset), axis=-1), grid_size, window_px)
+
+
+def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float) -> tuple[Array, Array]:
+    """One-hot first- and second-axis cells ``(..., M)`` of offsets ``(..., 2)`` (pixels) in an
+    ego-centred window; ``valid (...)`` False rows are all zero in the first. Half-open cells, as
+    :func:`cell_of`; an offset outside the window (or NaN) matches no cell. Counts are
+    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``)."""
+    ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
+    cells = jnp.arange(grid_size, dtype=offset.dtype)
+    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(offset.dtype)
+    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
     return oa, ob
 
 

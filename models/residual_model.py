@@ -44,6 +44,8 @@ import numpyro.distributions as dist
 from jax import Array
 from jax.typing import ArrayLike
 
+from crowdgp.models.grids import offset_onehots
+
 
 #: speed is divided by this (px/step) before it enters the kernel, so its lengthscale is ~1
 SPEED_UNIT = 10.0
@@ -168,12 +170,9 @@ def heading_grid(ego, h, n, others, valid, grid_size: int, window_px: float) -> 
     offset = jnp.asarray(others) - jnp.asarray(ego)[..., None, :]
     rel = jnp.stack([jnp.sum(offset * n, axis=-1), jnp.sum(offset * h, axis=-1)], axis=-1)
     ok = jnp.asarray(valid) & jnp.all(jnp.isfinite(offset), axis=-1)
-    # one-hot columns and rows contracted over neighbours (as crowdgp.models.grids does) instead
-    # of a scatter-add: the same integer counts, several times faster on XLA CPU
-    ab = jnp.floor((rel + window_px / 2.0) / (window_px / grid_size))
-    cells = jnp.arange(grid_size, dtype=offset.dtype)
-    oa = ((ab[..., 0, None] == cells) & ok[..., None]).astype(offset.dtype)  # (..., K, M)
-    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
+    # one-hot cells contracted over neighbours instead of a scatter-add: the same integer counts,
+    # several times faster on XLA CPU
+    oa, ob = offset_onehots(rel, ok, grid_size, window_px)  # (..., K, M)
     grid = jnp.einsum("...jb,...ja->...ba", ob, oa)  # index a + M b
     return grid.reshape(grid.shape[:-2] + (grid_size * grid_size,))
 
