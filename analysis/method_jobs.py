@@ -11,8 +11,9 @@ after the other (tested).
 A worker gets a :class:`MethodJob` (plain data: paths, the config's JSON, names) and rebuilds
 what it needs from the files the run has already written: the scene from its folder, the MAP fit
 from ``model.nc``, the posterior from ``posterior.nc``. Processes are started with ``spawn`` (JAX
-is not fork-safe); each compiles its own programs, and JAX's persistent compilation cache
-(:mod:`crowdgp.compile_cache`) lets them and later runs share the compiled ones.
+is not fork-safe) and set up by :func:`crowdgp.compile_cache.init_worker`; each compiles its own
+programs, and JAX's persistent compilation cache, when the parent has one, lets them and later runs
+share the compiled ones.
 """
 
 from __future__ import annotations
@@ -142,19 +143,6 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
                         scores, seconds, reused)
 
 
-def _worker(job: MethodJob) -> MethodResult:
-    """Entry point of a worker process: float64 and the compilation cache, then :func:`run_method`."""
-    import os
-
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    import crowdgp
-    from crowdgp import compile_cache
-
-    crowdgp.enable_x64()
-    compile_cache.enable()
-    return run_method(job)
-
-
 def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, **in_process) -> list[MethodResult]:
     """Every job's :class:`MethodResult`, in the order of ``jobs``.
 
@@ -173,12 +161,15 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, **in_p
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    from crowdgp import compile_cache
+
     rank = {m: i for i, m in enumerate(COST_ORDER)}
     order = sorted(range(len(jobs)), key=lambda i: (rank.get(jobs[i].name, -1), i))
     results: dict[int, MethodResult] = {}
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
-        futures = {pool.submit(_worker, jobs[i]): i for i in order}
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
+                             initializer=compile_cache.init_worker, initargs=(compile_cache.active(),)) as pool:
+        futures = {pool.submit(run_method, jobs[i]): i for i in order}
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
             if on_done is not None:

@@ -57,3 +57,15 @@ def active() -> str | None:
     import jax
 
     return jax.config.jax_compilation_cache_dir or None
+
+
+def init_worker(cache_dir: str | None) -> None:
+    """Set up a spawned crowdgp worker process (a ``ProcessPoolExecutor`` initializer): JAX on
+    the CPU, float64, and the parent's compilation cache folder (``active()`` there; ``None``:
+    no cache, as in the parent)."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import crowdgp
+
+    crowdgp.enable_x64()
+    if cache_dir:
+        enable(cache_dir)

@@ -35,7 +35,6 @@ Keys are explicit: GP ``(g, a)`` samples with ``jax.random.fold_in(key, 2 g + a)
 from __future__ import annotations
 
 import functools
-import os
 import time
 from typing import NamedTuple
 
@@ -243,33 +242,31 @@ def _key_parts(key) -> tuple:
     return np.asarray(key), False
 
 
-#: this process's samplers, one MCMC (one compilation) per trimmed data shape and settings
-_SAMPLERS: dict = {}
+#: a worker process's samplers, one MCMC (one compilation) per trimmed data shape and settings,
+#: reused across the GPs it is given (in this, the parent process, fit_nuts passes its own dict)
+_WORKER_SAMPLERS: dict = {}
 
 
-def _sample_gp(job: _GPJob) -> _GPResult:
-    """Sample one GP (in this process or a worker)."""
+def _sample_gp(job: _GPJob, samplers: dict | None = None) -> _GPResult:
+    """Sample one GP with a sampler from ``samplers`` (default: this worker's)."""
     t0 = time.perf_counter()
+    samplers = _WORKER_SAMPLERS if samplers is None else samplers
     raw, typed = job.key
     key = jax.random.wrap_key_data(jnp.asarray(raw)) if typed else jnp.asarray(raw)
     one = jax.tree.map(jnp.asarray, job.data)
     cache_key = (one.inputs.shape, tuple(sorted(job.settings.items())), job.progress)
-    if cache_key not in _SAMPLERS:
-        _SAMPLERS[cache_key] = make_mcmc(**job.settings, progress=job.progress)
-    mcmc = run_one(_SAMPLERS[cache_key], one, key)
+    if cache_key not in samplers:
+        samplers[cache_key] = make_mcmc(**job.settings, progress=job.progress)
+    mcmc = run_one(samplers[cache_key], one, key)
     p, s = _to_tree(mcmc, job.g, job.a, job.num_cells)
     return _GPResult(job.g, job.a, p, s, time.perf_counter() - t0)
 
 
 def _init_worker(cache_dir: str | None) -> None:
-    """A NUTS worker process: CPU, float64, one BLAS thread, the parent's compilation cache."""
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    import crowdgp
+    """A NUTS worker process: :func:`crowdgp.compile_cache.init_worker`, then one BLAS thread."""
     from crowdgp import compile_cache
 
-    crowdgp.enable_x64()
-    if cache_dir:
-        compile_cache.enable(cache_dir)
+    compile_cache.init_worker(cache_dir)
     blas_one_thread()  # the limit stays for the life of the worker
 
 
@@ -328,9 +325,10 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
                   f"{res.seconds:.1f} s", flush=True)
 
     if workers <= 1:
+        samplers: dict = {}  # freed with this call
         with blas_one_thread():
             for job in jobs:
-                record(_sample_gp(job))
+                record(_sample_gp(job, samplers))
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
