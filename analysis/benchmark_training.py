@@ -266,14 +266,9 @@ def fold_frames(scene: Scene, fold: TimeFold, max_horizon: int, stride: int) -> 
     """Prediction frame indices of a fold: every ``stride``-th index from the fold's start
     (at least 1) up to ``fold.hi - max_horizon`` (the whole future inside the fold), kept where
     someone is observed there and the step before and has a future (as ``full_frames``)."""
-    from crowdgp.analysis.evaluate import future_px
+    from crowdgp.analysis.evaluate import predictable_frames
 
-    out = []
-    for fi in range(max(fold.lo, 1), fold.hi - max_horizon + 1, stride):
-        cols = np.flatnonzero(scene.present[fi] & scene.present[fi - 1])
-        if any(len(future_px(scene, c, fi, 1)) for c in cols):
-            out.append(fi)
-    return np.asarray(out, np.int64)
+    return predictable_frames(scene, range(max(fold.lo, 1), fold.hi - max_horizon + 1, stride))
 
 
 def evaluate_frames(scene: Scene, predictor, config: Config, frame_indices: Sequence[int]):

@@ -304,8 +304,14 @@ def full_frames(scene: Scene, config: Config) -> NDArray[np.int64]:
     """Frame indices of the ``full`` protocol: the test part, where someone is predicted and
     has a future."""
     start = scene.frame_index(train_split(scene, config.num_train).test_start_frame)
+    return predictable_frames(scene, range(max(start, 1), len(scene.frames), config.full_frame_stride))
+
+
+def predictable_frames(scene: Scene, frame_indices: Iterable[int]) -> NDArray[np.int64]:
+    """The frame indices (each >= 1) of ``frame_indices`` where someone observed there and the
+    step before has a true position after it."""
     out = []
-    for fi in range(max(start, 1), len(scene.frames), config.full_frame_stride):
+    for fi in frame_indices:
         cols = np.flatnonzero(scene.present[fi] & scene.present[fi - 1])
         if any(len(future_px(scene, c, fi, 1)) for c in cols):
             out.append(fi)
