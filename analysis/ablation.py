@@ -489,6 +489,8 @@ DEFAULT_VARIANTS = {
     "history L=4": ResidualOptions(history_steps=4, gp_gain=0.0),
     "history L=16": ResidualOptions(history_steps=16, gp_gain=0.0),
     "crowdgp default: motion prior + GP correction x0.25": ResidualOptions(),
+    "+ GP correction x0.125": ResidualOptions(gp_gain=0.125),
+    "+ GP correction x0.375": ResidualOptions(gp_gain=0.375),
     "+ GP correction x0.5": ResidualOptions(gp_gain=0.5),
     "+ GP correction x1": ResidualOptions(gp_gain=1.0),
     "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),
