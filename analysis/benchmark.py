@@ -385,7 +385,12 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                                          f"{r['ess_per_s']:.1f}" for r in f["per_gp"]))
             extra.append(f"ESS/s on goal {e['goal']} x ({e['pairs']} pairs, {e['distinct']} distinct grids; "
                          f"{e['num_chains']} x ({e['num_warmup']} + {e['num_samples']}), compilation included): "
-                         f"collapsed {e['collapsed_ess_per_s']:.2f}, dense {e['dense_ess_per_s']:.3f}")
+                         f"collapsed {e['collapsed_ess_per_s']:.2f}, dense {e['dense_ess_per_s']:.3f}, "
+                         f"ratio {e['ess_per_s_ratio']:.1f}x")
+            if e.get("full_run_ess_per_s") is not None:
+                extra.append(f"the same GP in the full run: {e['full_run_ess_per_s']:.1f} ESS/s, "
+                             f"{e['full_run_ratio']:.0f}x the dense short run")
+            extra.append(f"judged ratio: {e['judged_on']}")
         if r["name"] == "map_fit":
             extra.append(f"{r['threads']} threads (one L-BFGS-B run per start and GP); one thread: "
                          f"{r['single_thread_median_s']:.3g} s, {r['single_thread_ratio']:.1f}x; log ML gap to "

@@ -59,8 +59,24 @@ def test_benchmark_quick_cli(eth_dir, tmp_path):
     assert names == ["map_fit", "nuts", "predict", "reproduce"]
     nuts = report["results"][1]
     assert nuts["ratio"] > 0 and nuts["full_run"]["num_chains"] == 2 and nuts["met"] is False
+    ess = nuts["ess_per_second"]  # judged on the full run's own GP against the dense short run
+    assert ess["judged_on"].startswith("crowdgp's full run") and nuts["ratio"] == ess["full_run_ratio"]
     rep = report["results"][3]
     assert rep["reference"] is None and rep["peak_memory_mib"] > 0 and rep["met"] is False
+
+
+@pytest.mark.parametrize("per_gp_axis, judged", [("x", 20.0), ("y", 4.0)])
+def test_nuts_judged_ratio_uses_the_full_runs_gp(per_gp_axis, judged):
+    """The judged ESS/s ratio: the short run's GP in the full run when it has per-GP times, else
+    the two short runs' ratio (an old posterior file without ``gp_seconds``)."""
+    from crowdgp.analysis.benchmark_nuts import judged_ess_ratio
+
+    short = {"goal": 0, "axis": "x", "dense_ess_per_s": 0.5, "ess_per_s_ratio": 4.0}
+    full = {"per_gp": [{"goal": 0, "axis": per_gp_axis, "ess_per_s": 10.0}]}
+    out = judged_ess_ratio(full, short)
+    assert out["judged_ratio"] == pytest.approx(judged)
+    assert (out["full_run_ratio"] is None) == (per_gp_axis != "x")
+    assert judged_ess_ratio({"per_gp": []}, short)["judged_ratio"] == 4.0
 
 
 def test_benchmark_cli_smoke_one_target(eth_dir, tmp_path):
