@@ -177,7 +177,8 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
     """``crowdgp reproduce`` end to end in a fresh process, twice: first with an empty JAX
     compilation cache (a fresh machine: every program compiles), then again with the cache that
     run filled (a rerun); wall time, stage times and peak memory of each. The target is judged on
-    the first (cold) run."""
+    the second run, as the issue's targets are (medians *after compilation*: the programs are read
+    from the cache, while tracing and lowering still run); the first run is reported beside it."""
     import subprocess
     import sys
     import tempfile
@@ -204,10 +205,10 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
             runs.append({"compile_cache": label, "wall_s": wall, "peak_memory_mib": run.get("peak_memory_mib"),
                          "jobs": run.get("jobs"), "stage_seconds": run.get("stage_seconds")})
     cold, warm = runs
-    target = "< 120 s end to end (MAP, both protocols, all methods; fresh compilation cache)"
-    return _result("reproduce", [cold["wall_s"]], None, None, target, bool(cold["wall_s"] < 120.0 and not quick),
-                   peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=cold["stage_seconds"],
-                   warm_cache_s=warm["wall_s"], warm_stage_seconds=warm["stage_seconds"], jobs=cold["jobs"],
+    target = "< 120 s end to end (MAP, both protocols, all methods; after compilation: compilation cache filled)"
+    return _result("reproduce", [warm["wall_s"]], None, None, target, bool(warm["wall_s"] < 120.0 and not quick),
+                   peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=warm["stage_seconds"],
+                   cold_cache_s=cold["wall_s"], cold_stage_seconds=cold["stage_seconds"], jobs=warm["jobs"],
                    runs=runs, quick=quick)
 
 
@@ -399,13 +400,14 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
             extra.append(f"compile (first call) {r['compile_s']:.2f} s")
         if r.get("peak_memory_mib") is not None:
             extra.append(f"peak memory {r['peak_memory_mib']:.0f} MiB")
-        if r.get("warm_cache_s") is not None:
-            extra.append(f"{r['jobs']} worker processes; rerun with the compilation cache of the first run: "
-                         f"{r['warm_cache_s']:.1f} s")
+        if r.get("cold_cache_s") is not None:
+            extra.append(f"{r['jobs']} worker processes; the judged run read the compilation cache that a first "
+                         f"run (empty cache, every program compiled) filled: that first run took {r['cold_cache_s']:.1f} s")
         if r.get("stage_seconds"):
-            extra.append("stages (first run): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
-        if r.get("warm_stage_seconds"):
-            extra.append("stages (rerun): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["warm_stage_seconds"].items()))
+            extra.append("stages (judged run): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
+        if r.get("cold_stage_seconds"):
+            extra.append("stages (first run, empty cache): "
+                         + ", ".join(f"{k} {v:.1f} s" for k, v in r["cold_stage_seconds"].items()))
         if extra:
             lines.append(f"\n- {r['name']}: " + "; ".join(extra))
     if scale_rows:
