@@ -344,6 +344,16 @@ def _bench_nuts(ctx: dict) -> dict:
 BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_reproduce]
 
 
+def write_nuts_per_gp(results: list[dict], out_dir: Path) -> None:
+    """``nuts_per_gp.md``: effective samples per second of each GP's sampler in the full NUTS run
+    of ``results`` (nothing when the run has no per-GP times)."""
+    from crowdgp.analysis.benchmark_nuts import per_gp_markdown
+
+    for r in results:
+        if r["name"] == "nuts" and r["full_run"].get("per_gp"):
+            write_text(out_dir / "nuts_per_gp.md", per_gp_markdown(r["full_run"], source=r["full_run"]["source"]))
+
+
 def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int = 5, quick: bool = False,
                    benches=None, scaling: bool = True, scaling_grid: dict | None = None,
                    nuts_posterior: str | Path | None = None, training: bool = False) -> dict:
@@ -364,6 +374,7 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         report["fit_time_scaling"] = fit_study._asdict()
         report["training_size_errors"] = size_errors._asdict()
     write_text(out_dir / "benchmarks.json", json.dumps(report, indent=2) + "\n")
+    write_nuts_per_gp(results, out_dir)
     lines = ["# Benchmarks", "", f"Machine: {report['machine']['cores']} cores, {report['machine']['cpu']}.",
              f"Repetitions: {repeats} (reference: fewer where slow). Medians after compilation.", "",
              "| target | crowdgp median [min, max] s | reference | reference median s | ratio | target | met |",

@@ -61,6 +61,8 @@ def test_benchmark_quick_cli(eth_dir, tmp_path):
     assert nuts["ratio"] > 0 and nuts["full_run"]["num_chains"] == 2 and nuts["met"] is False
     ess = nuts["ess_per_second"]  # judged on the full run's own GP against the dense short run
     assert ess["judged_on"].startswith("crowdgp's full run") and nuts["ratio"] == ess["full_run_ratio"]
+    per_gp = (tmp_path / "nuts_per_gp.md").read_text()  # one row per GP of the full run
+    assert per_gp.count("\n| ") == 1 + len(nuts["full_run"]["per_gp"]) == 1 + 2 * 4
     rep = report["results"][3]
     assert rep["reference"] is None and rep["peak_memory_mib"] > 0 and rep["met"] is False
 
