@@ -185,8 +185,10 @@ def test_far_apart_walkers_one_per_goal_all_zero_grids(tmp_path):
         write_scene(tmp_path, tracks, starts, destinations=np.array([[60.0, 30.0], [-30.0, 30.0]]))
     )
     config = CONFIG.replace(num_train=2, num_samples=4)
-    with pytest.warns(CrowdGPWarning, match="goal 0 has 1 training pedestrian"):
+    with pytest.warns(CrowdGPWarning, match="has 1 training pedestrian") as record:
         trained = train(scene, config)
+    lone = sorted(str(w.message).split(" has ")[0] for w in record if issubclass(w.category, CrowdGPWarning))
+    assert lone == ["goal 0", "goal 1"]  # one warning per goal resting on one track
     assert np.all(trained.goal_data.pairs[0].grids == 0) and np.all(trained.goal_data.pairs[1].grids == 0)
     check_fit(trained.fit)
     frame = int(scene.frames[np.flatnonzero(scene.present[:, 2])[5]])
