@@ -146,7 +146,7 @@ def fit_time_vs_training(
     Raises:
         ValueError: bad ``sizes`` or ``repeats``.
     """
-    from crowdgp.inference.map_fit import fit_map
+    from crowdgp.inference.map_fit import fit_map, fit_threads
     from crowdgp.inference.training import check_fit, check_goal_data
     from crowdgp.models.features import pairs_by_goal
 
@@ -192,13 +192,7 @@ def fit_time_vs_training(
             r = rows[-1]
             print(f"fit time n={r['size']}: {r['pedestrians']} peds, {r['training_pairs']} pairs, "
                   f"{r['distinct_grids']} grids, first {first:.2f} s, {len(times)} more: {times}", flush=True)
-    return FitTimeStudy(rows, skipped, repeats, max_seconds, _threads(threads))
-
-
-def _threads(threads: int | None) -> int:
-    import os
-
-    return max(1, threads if threads is not None else (os.cpu_count() or 1))
+    return FitTimeStudy(rows, skipped, repeats, max_seconds, fit_threads(threads))
 
 
 def fit_seconds(row: dict) -> tuple[float, str]:
@@ -351,6 +345,7 @@ def error_vs_training(
     """
     from crowdgp.analysis.evaluate import concat_rows
     from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
+    from crowdgp.inference.map_fit import fit_threads
     from crowdgp.inference.ours_predictor import OursPredictor
     from crowdgp.inference.training import fit_pedestrians
 
@@ -412,7 +407,7 @@ def error_vs_training(
         mean_peds = float(np.mean([p[1] for p in parts]))
         rows += _error_rows(concat_rows([p[2] for p in parts]), config, "pooled", label, mean_peds)
     return TrainingErrors(fold_info, fits, rows, skipped, len(folds), frame_stride, config.horizons,
-                          _threads(threads))
+                          fit_threads(threads))
 
 
 # --- outputs --------------------------------------------------------------------------------------

@@ -179,6 +179,11 @@ def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tu
     return _best(_optimise(data_one, config, u) for u in _starts(data_one, config, rng))
 
 
+def fit_threads(threads: int | None) -> int:
+    """The L-BFGS-B runs :func:`fit_map` makes at once for ``threads`` (default: the CPU count)."""
+    return max(1, threads if threads is not None else (os.cpu_count() or 1))
+
+
 def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) -> InteractionFit:
     """Fit all 2G GPs by MAP (type-II ML with ``config.prior == "flat"``).
 
@@ -203,7 +208,7 @@ def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) 
             one = jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], data)
             tasks.append((g, a, one, _starts(one, config, rng)))
     runs = [(i, one, u) for i, (_, _, one, starts) in enumerate(tasks) for u in starts]
-    threads = max(1, threads if threads is not None else (os.cpu_count() or 1))
+    threads = fit_threads(threads)
     # compile once here: tracing runs NumPyro's effect handlers, whose stack is global, so no two
     # threads may trace at once (every GP's data have the same padded shape: one program)
     _, one0, u0 = runs[0]
