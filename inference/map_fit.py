@@ -8,6 +8,15 @@ jitted JAX value and gradient, within the config's bounds; ``map_restarts`` extr
 first from unit scales, the others from jittered points), the best optimum kept. (``jax.scipy.optimize.minimize`` BFGS was seen to stop
 early on this problem; L-BFGS-B with bounds does not.)
 
+Every start is run twice, in the two coordinate systems of :data:`COORDINATES`: log standard
+deviations of ``sigma_f`` and ``sigma_n`` (ours), and log variances (scikit-learn's ``theta``).
+The two end in different basins from the same start (the objective is multimodal in the 16
+lengthscales): on the paper's training set scikit-learn's optimum was 0.04 nats higher on goal
+3 x from log variances only, and ours higher on goal 0 from log standard deviations (performance
+issue, measured on the zero-mean model of ``crowdgp benchmark``). Each GP is optimised on its own
+distinct grids only (:func:`own_data`): the padding of :func:`collapse_goal_data` to the largest
+goal is masked out exactly, but costs the small goals up to (128/15)^3 in every Cholesky.
+
 The MAP is the mode of the density over the natural parameters (sigma_f, lengthscales, sigma_n,
 mean); the log transform is only the optimiser's coordinates (no Jacobian is added).
 """
@@ -32,6 +41,8 @@ from crowdgp.models.interaction import interaction_model
 from crowdgp.numerics import require_x64
 
 AXES = ("x", "y")
+#: the optimiser's coordinates of ``sigma_f`` and ``sigma_n`` (the lengthscales are always log)
+COORDINATES = ("log_sd", "log_variance")
 
 
 class InteractionFit(NamedTuple):
@@ -147,22 +158,50 @@ def _starts(data_one: Collapsed, config: Config, rng: np.random.Generator) -> li
     return [u0] + ([np.clip(unit, lo, hi)] + jittered[1:] if config.map_restarts else [])
 
 
-def _optimise(data_one: Collapsed, config: Config, start: NDArray) -> scipy.optimize.OptimizeResult:
-    """One L-BFGS-B run of one GP from ``start`` within the config's bounds."""
+def own_data(data_one: Collapsed) -> Collapsed:
+    """``data_one`` (batch ``(1, 1)``) cut to its real groups: the padding rows of
+    :func:`collapse_goal_data` (masked, after the real ones) dropped. The objective is the same
+    up to float round-off."""
+    mask = np.asarray(data_one.mask).reshape(-1)
+    n = int(mask.sum())
+    if not mask[:n].all():
+        raise ValueError("collapsed data: padding rows must follow the real groups")
+    return jax.tree.map(lambda x: x[:, :, :n], data_one)
+
+
+def _coordinate_scale(num_params: int, num_cells: int, coordinates: str) -> NDArray:
+    """Optimiser coordinates ``t = scale * u`` of the log-parameters ``u``: 2 on ``sigma_f`` and
+    ``sigma_n`` for log variances, else 1."""
+    if coordinates not in COORDINATES:
+        raise ValueError(f"coordinates must be one of {COORDINATES}, got {coordinates!r}")
+    scale = np.ones(num_params)
+    if coordinates == "log_variance":
+        scale[0] = scale[num_cells + 1] = 2.0
+    return scale
+
+
+def _optimise(data_one: Collapsed, config: Config, start: NDArray,
+              coordinates: str = "log_sd") -> scipy.optimize.OptimizeResult:
+    """One L-BFGS-B run of one GP from ``start`` (log-parameters) within the config's bounds,
+    in ``coordinates`` (:data:`COORDINATES`); ``x`` of the result is in log-parameters."""
     num_cells = data_one.inputs.shape[-1]
     mf, prior, jitter = config.mean_function, config.prior, config.jitter
+    scale = _coordinate_scale(len(start), num_cells, coordinates)
 
-    def fun(u):
-        val, grad = _value_and_grad(jnp.asarray(u), data_one, mf, prior, jitter)
+    def fun(t):
+        val, grad = _value_and_grad(jnp.asarray(t / scale), data_one, mf, prior, jitter)
         val = float(val)
         if not np.isfinite(val):
-            return 1e30, np.zeros_like(u)
-        return val, np.asarray(grad, dtype=np.float64)
+            return 1e30, np.zeros_like(t)
+        return val, np.asarray(grad, dtype=np.float64) / scale
 
-    return scipy.optimize.minimize(
-        fun, start, jac=True, method="L-BFGS-B", bounds=_bounds(config, num_cells, mf),
+    bounds = [(lo * c, hi * c) for (lo, hi), c in zip(_bounds(config, num_cells, mf), scale)]
+    res = scipy.optimize.minimize(
+        fun, np.asarray(start) * scale, jac=True, method="L-BFGS-B", bounds=bounds,
         options={"maxiter": 2000, "maxfun": 4000, "ftol": 1e-12, "gtol": 1e-7},
     )
+    res.x = res.x / scale  # exact: the scale is a power of two
+    return res
 
 
 def _best(results) -> tuple[NDArray, float, bool]:
@@ -174,9 +213,15 @@ def _best(results) -> tuple[NDArray, float, bool]:
     return best.x, float(best.fun), bool(best.success)
 
 
+def _runs(data_one: Collapsed, config: Config, rng: np.random.Generator) -> list[tuple[NDArray, str]]:
+    """Every (start, coordinates) of one GP, in the order the best of equals is picked."""
+    return [(u, c) for u in _starts(data_one, config, rng) for c in COORDINATES]
+
+
 def fit_one(data_one: Collapsed, config: Config, rng: np.random.Generator) -> tuple[NDArray, float, bool]:
     """Optimise one GP; ``data_one`` has batch ``(1, 1)``. Returns (log-params, objective, ok)."""
-    return _best(_optimise(data_one, config, u) for u in _starts(data_one, config, rng))
+    own = own_data(data_one)
+    return _best(_optimise(own, config, u, c) for u, c in _runs(own, config, rng))
 
 
 def fit_threads(threads: int | None) -> int:
@@ -202,26 +247,26 @@ def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) 
     us = np.zeros((num_goals, 2, num_cells + 3))
     obj = np.zeros((num_goals, 2))
     ok = np.zeros((num_goals, 2), bool)
-    tasks = []  # (g, a, data of that GP, its starts), the starts drawn in the order (g, a)
+    tasks = []  # (g, a, that GP's own data, its runs), the starts drawn in the order (g, a)
     for g in range(num_goals):
         for a in range(2):
-            one = jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], data)
-            tasks.append((g, a, one, _starts(one, config, rng)))
-    runs = [(i, one, u) for i, (_, _, one, starts) in enumerate(tasks) for u in starts]
+            one = own_data(jax.tree.map(lambda x, g=g, a=a: x[g : g + 1, a : a + 1], data))
+            tasks.append((g, a, one, _runs(one, config, rng)))
+    runs = [(i, one, u, c) for i, (_, _, one, task_runs) in enumerate(tasks) for u, c in task_runs]
     threads = fit_threads(threads)
-    # compile once here: tracing runs NumPyro's effect handlers, whose stack is global, so no two
-    # threads may trace at once (every GP's data have the same padded shape: one program)
-    _, one0, u0 = runs[0]
-    _value_and_grad(jnp.asarray(u0), one0, config.mean_function, config.prior, config.jitter)
+    # compile here, once per data shape (one per goal): tracing runs NumPyro's effect handlers,
+    # whose stack is global, so no two threads may trace at once
+    for _, one, u, _ in {r[1].inputs.shape: r for r in runs}.values():
+        _value_and_grad(jnp.asarray(u), one, config.mean_function, config.prior, config.jitter)
     if threads == 1:
-        results = [_optimise(one, config, u) for _, one, u in runs]
+        results = [_optimise(one, config, u, c) for _, one, u, c in runs]
     else:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=min(threads, len(runs))) as pool:
-            results = list(pool.map(lambda r: _optimise(r[1], config, r[2]), runs))
+            results = list(pool.map(lambda r: _optimise(r[1], config, r[2], r[3]), runs))
     for i, (g, a, _, _) in enumerate(tasks):
-        u, f, success = _best(res for (j, _, _), res in zip(runs, results) if j == i)
+        u, f, success = _best(res for (j, _, _, _), res in zip(runs, results) if j == i)
         us[g, a, : len(u)] = u
         obj[g, a], ok[g, a] = -f, success
     hyper = Hyper(

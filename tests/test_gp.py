@@ -16,7 +16,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
-from crowdgp.inference.map_fit import collapse_goal_data, fit_map, fit_one, log_marginal
+from crowdgp.inference.map_fit import (
+    COORDINATES,
+    _neg_log_joint,
+    _optimise,
+    _starts,
+    collapse_goal_data,
+    fit_map,
+    fit_one,
+    log_marginal,
+    own_data,
+)
 from crowdgp.models.features import GoalData, Pairs, pairs_by_goal, train_split
 from crowdgp.models.gp import (
     Hyper,
@@ -394,6 +404,60 @@ def test_type2_ml_optimum_at_least_sklearns(eth_goal_data):
         warnings.simplefilter("ignore")  # ConvergenceWarning at the bounds of irrelevant cells
         gpr.fit(x, y)
     assert ours >= gpr.log_marginal_likelihood_value_ - 1e-3
+
+
+def test_type2_ml_reaches_sklearns_basin_on_goal_3_x(eth_goal_data):
+    """Goal 3 x (the GP where log-sd coordinates alone stopped 0.04 nats below scikit-learn, in
+    another basin): the fit, run in both coordinate systems, is no worse than scikit-learn's
+    optimum from its own default start (unit scales, lengthscales 2: our restart 1 too)."""
+    config = Config(prior="flat", mean_function="zero")
+    pairs = eth_goal_data.pairs[3]
+    x, y = pairs.grids, pairs.velocities[:, 0]
+    one = jax.tree.map(lambda leaf: leaf[None, None], collapse(x, y))
+    _, objective, ok = fit_one(one, config, np.random.default_rng(config.map_seed))
+    gpr = gp_module.GaussianProcessRegressor(
+        sk_kernel(hyper(1.0, np.full(config.num_cells, 2.0), 1.0), config), alpha=config.jitter,
+        normalize_y=False, n_restarts_optimizer=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        gpr.fit(x, y)
+    assert ok
+    assert -objective >= gpr.log_marginal_likelihood_value_ - 1e-3
+
+
+@pytest.mark.parametrize("coordinates", COORDINATES)
+def test_optimiser_coordinates_return_log_parameters(eth_goal_data, coordinates):
+    """Each coordinate system's run reports ``x`` in log-parameters, at which the objective is the
+    run's ``fun``, within the bounds."""
+    config = Config(prior="flat", mean_function="zero")
+    pairs = eth_goal_data.pairs[2]
+    one = jax.tree.map(lambda leaf: leaf[None, None], collapse(pairs.grids, pairs.velocities[:, 1]))
+    start = _starts(one, config, np.random.default_rng(0))[0]
+    res = _optimise(one, config, start, coordinates)
+    value = _neg_log_joint(jnp.asarray(res.x), one, config.mean_function, config.prior, config.jitter)
+    assert float(value) == pytest.approx(res.fun, rel=1e-12)
+    lo, hi = np.log(config.sigma_n_bounds)
+    assert lo - 1e-12 <= res.x[1 + config.num_cells] <= hi + 1e-12
+    with pytest.raises(ValueError, match="coordinates"):
+        _optimise(one, config, start, "log_precision")
+
+
+def test_own_data_drops_only_padding(small_goal_data):
+    """Cutting a GP to its own groups keeps its objective (to round-off) and every real group."""
+    config = Config(grid_size=2, prior="flat", mean_function="constant")
+    data = collapse_goal_data(small_goal_data)  # padded to the largest goal's 10 groups
+    rng = np.random.default_rng(3)
+    for g, n_distinct in enumerate((7, 4, 10)):
+        padded = jax.tree.map(lambda leaf, g=g: leaf[g : g + 1, :1], data)
+        own = own_data(padded)
+        assert own.inputs.shape[2] == n_distinct and bool(np.all(own.mask))
+        u = rng.normal(size=config.num_cells + 3) * 0.3
+        args = (config.mean_function, config.prior, config.jitter)
+        assert float(_neg_log_joint(jnp.asarray(u), own, *args)) == pytest.approx(
+            float(_neg_log_joint(jnp.asarray(u), padded, *args)), rel=1e-12)
+    holed = padded._replace(mask=jnp.asarray(np.r_[False, np.ones(9, bool)])[None, None])
+    with pytest.raises(ValueError, match="padding"):  # a masked row before a real one
+        own_data(holed)
 
 
 # --------------------------------------------------------------------------- analytic gradient
