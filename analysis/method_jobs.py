@@ -167,8 +167,9 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, **in_p
     order = sorted(range(len(jobs)), key=lambda i: (rank.get(jobs[i].name, -1), i))
     results: dict[int, MethodResult] = {}
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                             initializer=compile_cache.init_worker, initargs=(compile_cache.active(),)) as pool:
+    processes = min(workers, len(jobs))
+    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=compile_cache.init_worker,
+                             initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
         futures = {pool.submit(run_method, jobs[i]): i for i in order}
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()

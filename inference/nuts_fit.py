@@ -262,11 +262,11 @@ def _sample_gp(job: _GPJob, samplers: dict | None = None) -> _GPResult:
     return _GPResult(job.g, job.a, p, s, time.perf_counter() - t0)
 
 
-def _init_worker(cache_dir: str | None) -> None:
+def _init_worker(cache_dir: str | None, single_thread: bool = False) -> None:
     """A NUTS worker process: :func:`crowdgp.compile_cache.init_worker`, then one BLAS thread."""
     from crowdgp import compile_cache
 
-    compile_cache.init_worker(cache_dir)
+    compile_cache.init_worker(cache_dir, single_thread)
     blas_one_thread()  # the limit stays for the life of the worker
 
 
@@ -336,8 +336,9 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         from crowdgp import compile_cache
 
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx,
-                                 initializer=_init_worker, initargs=(compile_cache.active(),)) as pool:
+        processes = min(workers, len(jobs))
+        with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
             for fut in as_completed([pool.submit(_sample_gp, job) for job in jobs]):
                 record(fut.result())
     for g in range(g_n):
