@@ -64,9 +64,22 @@ def _result(name, ours, reference, ref_times, target, met, **extra):
         "ratio": None if ref_times is None else float(np.median(ref_times) / np.median(ours)),
         "target": target,
         "met": met,
+        "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     r.update(extra)
     return r
+
+
+def carried_results(previous: dict | None, results: list[dict], quick: bool) -> list[dict]:
+    """``results`` plus every target of ``previous`` (an earlier ``benchmarks.json``) that this
+    run did not measure (``--only``), each marked ``carried_over: True``, in :data:`BENCHES`
+    order. Nothing is carried into or out of a ``--quick`` run."""
+    if not previous or bool(previous.get("quick")) != bool(quick):
+        return results
+    done = {r["name"] for r in results}
+    carried = [dict(r, carried_over=True) for r in previous.get("results", []) if r["name"] not in done]
+    order = {b.__name__.removeprefix("_bench_"): i for i, b in enumerate(BENCHES)}
+    return sorted(results + carried, key=lambda r: order.get(r["name"], len(order)))
 
 
 def bench_map_fit(scene, config: Config, repeats: int) -> dict:
@@ -363,6 +376,10 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
     ctx = {"scene": scene, "config": config, "repeats": repeats, "quick": quick,
            "fit": train(scene, config).fit, "nuts_posterior": nuts_posterior}
     results = [bench(ctx) for bench in (BENCHES if benches is None else benches)]
+    if benches is not None:  # --only: keep the other targets of the file this run updates
+        previous = out_dir / "benchmarks.json"
+        results = carried_results(json.loads(previous.read_text()) if previous.exists() else None,
+                                  results, quick)
     scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick,
                                     grid=scaling_grid) if scaling else []
     report = {"machine": machine(), "versions": package_versions(), "repeats": repeats,
@@ -419,6 +436,9 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         if r.get("cold_stage_seconds"):
             extra.append("stages (first run, empty cache): "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in r["cold_stage_seconds"].items()))
+        if r.get("carried_over"):
+            extra.append(f"not measured in this run (--only): carried over from the earlier run of this file"
+                         f"{', measured ' + r['measured_utc'] if r.get('measured_utc') else ''}")
         if extra:
             lines.append(f"\n- {r['name']}: " + "; ".join(extra))
     if scale_rows:

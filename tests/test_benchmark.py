@@ -94,3 +94,16 @@ def test_benchmark_cli_smoke_one_target(eth_dir, tmp_path):
                 "ratio", "target", "met"):
         assert key in r, key
     assert "| predict |" in (tmp_path / "benchmarks.md").read_text()
+
+
+def test_only_carries_the_other_targets_of_the_file_it_updates():
+    from crowdgp.analysis.benchmark import carried_results
+
+    old = {"quick": False, "results": [{"name": n, "met": False} for n in ("map_fit", "nuts", "predict", "reproduce")]}
+    new = [{"name": "predict", "met": True}]
+    out = carried_results(old, new, quick=False)
+    assert [r["name"] for r in out] == ["map_fit", "nuts", "predict", "reproduce"]
+    assert out[2] == new[0] and "carried_over" not in out[2]
+    assert all(r["carried_over"] for i, r in enumerate(out) if i != 2)
+    assert carried_results(old, new, quick=True) == new  # a quick run never mixes with a full one
+    assert carried_results(None, new, quick=False) == new
