@@ -143,15 +143,27 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
                         scores, seconds, reused)
 
 
-def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, **in_process) -> list[MethodResult]:
+#: methods whose stage reads the run's MAP fit or posterior (``model.nc``, ``posterior.nc``)
+FIT_METHODS = ("ours", "ours_frozen", "ours_nuts")
+
+
+def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepare=None,
+                **in_process) -> list[MethodResult]:
     """Every job's :class:`MethodResult`, in the order of ``jobs``.
 
     ``workers <= 1``: one after the other in this process (``in_process``: ``scene``, ``fit``,
     ``tree``, ``cache`` passed to :func:`run_method`). Otherwise a pool of ``workers`` spawned
     processes, the costliest methods first (:data:`COST_ORDER`). ``on_done(result)`` is called as
     each finishes (progress lines).
+
+    ``prepare``: what the :data:`FIT_METHODS` need first (the MAP fit, written to ``model.nc``),
+    called once in this process; it returns more ``in_process`` arguments (``{"fit": ...}``). With
+    a pool, the other methods are already running while it works (the parent is otherwise idle),
+    and the fitted methods are queued after it returns; without one it runs first.
     """
     if workers <= 1 or len(jobs) <= 1:
+        if prepare is not None:
+            in_process = {**in_process, **prepare()}
         out = []
         for job in jobs:
             out.append(run_method(job, **in_process))
@@ -165,12 +177,16 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, **in_p
 
     rank = {m: i for i, m in enumerate(COST_ORDER)}
     order = sorted(range(len(jobs)), key=lambda i: (rank.get(jobs[i].name, -1), i))
+    later = [i for i in order if prepare is not None and jobs[i].name in FIT_METHODS]
     results: dict[int, MethodResult] = {}
     ctx = multiprocessing.get_context("spawn")
     processes = min(workers, len(jobs))
     with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=compile_cache.init_worker,
                              initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
-        futures = {pool.submit(run_method, jobs[i]): i for i in order}
+        futures = {pool.submit(run_method, jobs[i]): i for i in order if i not in later}
+        if prepare is not None:
+            prepare()
+            futures.update({pool.submit(run_method, jobs[i]): i for i in later})
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
             if on_done is not None:

@@ -222,11 +222,20 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     if scenarios:
         write_scenarios(out / "scenarios.csv", scenarios, scene)
     train_split(scene, config.num_train)  # a bad split fails here, before any work
-    fit = _fit_stage(scene, config, out, cache, stages)
+    fitted: dict = {}
+
+    def prepare() -> dict:
+        """The MAP fit (``model.nc``) and the goal-inference report; with a worker pool this runs
+        while the methods that do not read the fit are evaluated (:func:`run_methods`)."""
+        fitted["fit"] = _fit_stage(scene, config, out, cache, stages)
+        fitted["goal_acc"] = stages.run("goal inference", goal_inference_report, scene, config, fitted["fit"], out)
+        return {"fit": fitted["fit"]}
+
     tree, nuts_info = (None, None)
-    if inference == "nuts":
-        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fit, posterior, progress, jobs)
-    goal_acc = stages.run("goal inference", goal_inference_report, scene, config, fit, out)
+    if inference == "nuts":  # the posterior stage reads the fit, and ours_nuts's job the posterior's hash
+        prepare()
+        prepare = None
+        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fitted["fit"], posterior, progress, jobs)
 
     method_jobs = [
         MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(), tuple(protocols),
@@ -246,7 +255,9 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
                 cache.reused.append(f"evaluate_{res.name}")
 
     t_eval = time.perf_counter()
-    results = run_methods(method_jobs, jobs, on_done=done, scene=scene, fit=fit, tree=tree, cache=cache)
+    results = run_methods(method_jobs, jobs, on_done=done, prepare=prepare, scene=scene, fit=fitted.get("fit"),
+                          tree=tree, cache=cache)
+    fit, goal_acc = fitted["fit"], fitted["goal_acc"]
     stages.times["evaluate (all methods, wall)"] = time.perf_counter() - t_eval
     payloads = {r.name: r.payload for r in results}
     rows = concat_rows([r.rows for r in results])
