@@ -357,36 +357,32 @@ def test_collapsed_pairs_group_each_agents_identical_grids(crowd_scene):
             np.testing.assert_allclose(own.within_ss[i, :k, a], np.asarray(ref.within_ss)[:k], rtol=1e-9, atol=1e-9)
 
 
-def test_raw_and_collapsed_pairs_give_the_same_rollout(crowd_scene):
-    """The simulator on the raw pairs (own=None) and on the collapsed ones: the same numbers."""
-    feats = features(observe_crowd(crowd_scene, int(crowd_scene.frames[6])))
-    hyper = hand_hyper(2)
-    kw = dict(horizon=H, num_samples=S, grid_mode="mean", grid_size=M, window_px=W, jitter=JITTER)
-    a = simulate(hyper, feats, jax.random.key(2), **kw)
-    b = simulate(hyper, feats._replace(own=None), jax.random.key(2), **kw)
-    np.testing.assert_allclose(np.asarray(a.goal_posterior), np.asarray(b.goal_posterior), rtol=0, atol=1e-10)
-    np.testing.assert_allclose(np.asarray(a.samples), np.asarray(b.samples), rtol=0, atol=1e-8)
-    np.testing.assert_array_equal(np.asarray(a.goals), np.asarray(b.goals))
-
-
 @pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 16, 17, 33, 64])
 def test_group_bucket_is_the_next_power_of_two_from_8(n):
     u = group_bucket(n, 64)
     assert u >= max(n, 8) and u & (u - 1) == 0 and u <= 64 and (u == 8 or u < 2 * n)
 
 
-def test_group_padding_does_not_change_the_rollout(crowd_scene):
-    """The collapsed groups padded to their bucket or to many more masked rows: the same goal
-    posterior and samples (padded rows are exact no-ops, up to round-off)."""
+def _padded_groups(own, size: int):
+    """``own`` with masked zero rows appended up to ``size`` groups per agent."""
+    u = own.inputs.shape[1]
+    return jax.tree.map(lambda a: np.concatenate([a, np.zeros((a.shape[0], size - u) + a.shape[2:], a.dtype)], 1), own)
+
+
+@pytest.mark.parametrize("layout", ["raw pairs", "groups padded to 64"])
+def test_other_pair_layouts_give_the_same_rollout(crowd_scene, layout):
+    """The simulator on the raw pairs (``own=None``), or on the collapsed groups padded far beyond
+    their bucket (masked rows are exact no-ops): the same numbers as on the collapsed groups."""
     feats = features(observe_crowd(crowd_scene, int(crowd_scene.frames[6])))
-    u = feats.own.inputs.shape[1]
-    wide = jax.tree.map(
-        lambda a: np.concatenate([a, np.zeros((a.shape[0], 64 - u) + a.shape[2:], a.dtype)], axis=1), feats.own)
-    assert wide.mask.shape[1] == 64 and wide.mask.sum() == feats.own.mask.sum()
+    if layout == "raw pairs":
+        other = feats._replace(own=None)
+    else:
+        other = feats._replace(own=_padded_groups(feats.own, 64))
+        assert other.own.mask.shape[1] == 64 and other.own.mask.sum() == feats.own.mask.sum()
     hyper = hand_hyper(2)
     kw = dict(horizon=H, num_samples=S, grid_mode="mean", grid_size=M, window_px=W, jitter=JITTER)
-    a = simulate(hyper, feats, jax.random.key(3), **kw)
-    b = simulate(hyper, feats._replace(own=wide), jax.random.key(3), **kw)
+    a = simulate(hyper, feats, jax.random.key(2), **kw)
+    b = simulate(hyper, other, jax.random.key(2), **kw)
     np.testing.assert_allclose(np.asarray(a.goal_posterior), np.asarray(b.goal_posterior), rtol=0, atol=1e-10)
     np.testing.assert_allclose(np.asarray(a.samples), np.asarray(b.samples), rtol=0, atol=1e-8)
     np.testing.assert_array_equal(np.asarray(a.goals), np.asarray(b.goals))
