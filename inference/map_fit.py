@@ -11,9 +11,10 @@ early on this problem; L-BFGS-B with bounds does not.)
 Every start is run twice, in the two coordinate systems of :data:`COORDINATES`: log standard
 deviations of ``sigma_f`` and ``sigma_n`` (ours), and log variances (scikit-learn's ``theta``).
 The two end in different basins from the same start (the objective is multimodal in the 16
-lengthscales): on the paper's training set scikit-learn's optimum was 0.04 nats higher on goal
-3 x from log variances only, and ours higher on goal 0 from log standard deviations (performance
-issue, measured on the zero-mean model of ``crowdgp benchmark``). Each GP is optimised on its own
+lengthscales). On the paper's training set, log standard deviations alone stayed 0.04 nats below
+scikit-learn's optimum on goal 3 x (the zero-mean model of ``crowdgp benchmark``) and 0.03 below
+the best of both on goal 0 (the default model); log variances alone stayed 0.07 below it on goal
+1 y (default model). Each GP is optimised on its own
 distinct grids only (:func:`own_data`): the padding of :func:`collapse_goal_data` to the largest
 goal is masked out exactly, but costs the small goals up to (128/15)^3 in every Cholesky.
 
