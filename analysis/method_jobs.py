@@ -185,7 +185,11 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepar
                              initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
         futures = {pool.submit(run_method, jobs[i]): i for i in order if i not in later}
         if prepare is not None:
-            prepare()
+            try:
+                prepare()
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)  # queued methods never start
+                raise
             futures.update({pool.submit(run_method, jobs[i]): i for i in later})
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
