@@ -120,8 +120,8 @@ def group_bucket(n: int, max_pairs: int) -> int:
     """Padded number of distinct grids per agent: the next power of two, at least 8, at most
     ``max_pairs``. Conditioning the 128 GPs of an 11-agent crowd (padded to 16, G = 4) costs 5.8
     / 1.8 / 0.7 ms at U = 32 / 16 / 8 (measured side by side), and ETH's evaluation crowds need
-    U <= 8 in 60 % and U <= 16 in 93 % of the 1953 predictions of both protocols; each padded size is one more compiled
-    simulator (seconds, once per compilation cache)."""
+    U <= 8 in 60 % and U <= 16 in 93 % of the 1953 predictions of both protocols; each padded
+    size is one more compiled simulator (seconds, once per compilation cache)."""
     return min(max(8, 1 << max(0, int(n) - 1).bit_length()), max_pairs)
 
 
