@@ -78,7 +78,7 @@ def carried_results(previous: dict | None, results: list[dict], quick: bool) -> 
         return results
     done = {r["name"] for r in results}
     carried = [dict(r, carried_over=True) for r in previous.get("results", []) if r["name"] not in done]
-    order = {b.__name__.removeprefix("_bench_"): i for i, b in enumerate(BENCHES)}
+    order = {bench_name(b): i for i, b in enumerate(BENCHES)}
     return sorted(results + carried, key=lambda r: order.get(r["name"], len(order)))
 
 
@@ -355,6 +355,11 @@ def _bench_nuts(ctx: dict) -> dict:
 #: the targets, in order: each takes the context ``{"scene", "config", "repeats", "quick", "fit",
 #: "nuts_posterior"}``
 BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_reproduce]
+
+
+def bench_name(bench) -> str:
+    """The target name of a function of :data:`BENCHES` (``_bench_map_fit`` -> ``map_fit``)."""
+    return bench.__name__.removeprefix("_bench_")
 
 
 def write_nuts_per_gp(results: list[dict], out_dir: Path) -> None:

@@ -170,19 +170,15 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepar
             if on_done is not None:
                 on_done(out[-1])
         return out
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     from crowdgp import compile_cache
 
     rank = {m: i for i, m in enumerate(COST_ORDER)}
     order = sorted(range(len(jobs)), key=lambda i: (rank.get(jobs[i].name, -1), i))
-    later = [i for i in order if prepare is not None and jobs[i].name in FIT_METHODS]
+    later = [i for i in order if jobs[i].name in FIT_METHODS] if prepare is not None else []
     results: dict[int, MethodResult] = {}
-    ctx = multiprocessing.get_context("spawn")
-    processes = min(workers, len(jobs))
-    with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=compile_cache.init_worker,
-                             initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
+    with compile_cache.worker_pool(min(workers, len(jobs))) as pool:
         futures = {pool.submit(run_method, jobs[i]): i for i in order if i not in later}
         if prepare is not None:
             try:

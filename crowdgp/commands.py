@@ -80,9 +80,9 @@ def cmd_benchmark(args) -> int:
     config = _load_config(args)
     scene = _scene(args, config)
     repeats = 2 if args.quick else args.repeats
-    from crowdgp.analysis.benchmark import BENCHES
+    from crowdgp.analysis.benchmark import BENCHES, bench_name
 
-    benches = None if not args.only else [b for b in BENCHES if b.__name__.removeprefix("_bench_") in args.only]
+    benches = None if not args.only else [b for b in BENCHES if bench_name(b) in args.only]
     report = run_benchmarks(scene, config, args.out, repeats=repeats, quick=args.quick,
                             nuts_posterior=args.nuts_posterior, benches=benches, scaling=not args.no_scaling,
                             training=args.training_scaling)

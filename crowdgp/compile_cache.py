@@ -71,6 +71,19 @@ def workers_fill_cores(processes: int) -> bool:
     return processes >= (os.cpu_count() or 1)
 
 
+def worker_pool(processes: int, initializer=None):
+    """A ``ProcessPoolExecutor`` of ``processes`` spawned crowdgp workers (JAX is not fork-safe),
+    each set up by ``initializer(cache_dir, single_thread)`` (default :func:`init_worker`) with
+    this process's compilation cache and one XLA thread when they fill the cores
+    (:func:`workers_fill_cores`)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=initializer or init_worker,
+                               initargs=(active(), workers_fill_cores(processes)))
+
+
 def init_worker(cache_dir: str | None, single_thread: bool = False) -> None:
     """Set up a spawned crowdgp worker process (a ``ProcessPoolExecutor`` initializer): JAX on
     the CPU, float64, and the parent's compilation cache folder (``active()`` there; ``None``:

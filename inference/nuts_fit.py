@@ -330,15 +330,11 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             for job in jobs:
                 record(_sample_gp(job, samplers))
     else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import as_completed
 
         from crowdgp import compile_cache
 
-        ctx = multiprocessing.get_context("spawn")
-        processes = min(workers, len(jobs))
-        with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(compile_cache.active(), compile_cache.workers_fill_cores(processes))) as pool:
+        with compile_cache.worker_pool(min(workers, len(jobs)), _init_worker) as pool:
             for fut in as_completed([pool.submit(_sample_gp, job) for job in jobs]):
                 record(fut.result())
     for g in range(g_n):
