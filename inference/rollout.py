@@ -271,9 +271,13 @@ def simulate(
     else:
         # every sample reads the same grid: predict once per (draw, agent, goal, axis), then gather
 
+        num_goals = jnp.shape(hyper.sigma_f)[1]
+        choice = (jax.nn.one_hot(draw_of_sample, num_draws, dtype=feats.current.dtype)[:, None, :, None]
+                  * jax.nn.one_hot(goals, num_goals, dtype=feats.current.dtype)[:, :, None, :])  # (S,N,K,G)
+
         def predictive(grid):  # grid (N, D), the one every sample reads -> mean, var (S, N, 2)
             mean, var = predict_shared_grid(posts, grid)  # (K, N, G, 2)
-            pick = lambda t: t[draw_of_sample[:, None], agent_idx, goals]  # noqa: E731
+            pick = lambda t: jnp.einsum("snkg,knga->sna", choice, t)  # noqa: E731
             return pick(mean), pick(var)
 
     noise_var = posts.hyper.sigma_n[draw_of_sample[:, None], agent_idx, goals] ** 2  # (S, N, 2)
