@@ -269,7 +269,9 @@ def simulate(
             fn = jax.vmap(fn, in_axes=(0, 0))  # samples
             return fn(sample_posts, grids)
     else:
-        # every sample reads the same grid: predict once per (draw, agent, goal, axis), then gather
+        # every sample reads the same grid: predict once per (draw, agent, goal, axis), then pick each
+        # sample's (draw, goal) by a one-hot product (exact; the gather took ~1 ms of a 10 ms rollout of
+        # the N = 11 benchmark crowd on XLA CPU)
 
         num_goals = jnp.shape(hyper.sigma_f)[1]
         choice = (jax.nn.one_hot(draw_of_sample, num_draws, dtype=feats.current.dtype)[:, None, :, None]
