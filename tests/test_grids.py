@@ -282,6 +282,14 @@ def test_mean_grid_over_samples_is_the_mean_of_the_per_sample_grids():
     np.testing.assert_array_equal(mean, per_sample.mean(axis=0))
 
 
+@pytest.mark.parametrize("shape", [(0,), (3, 0), (2, 1)], ids=["no agent", "frames without agents", "one agent"])
+def test_numpy_grids_of_empty_and_lone_crowds(shape):
+    """No agent, or one agent alone: every grid exists and is empty (no division by a zero count)."""
+    pos = np.zeros(shape + (2,))
+    out = frame_grids_numpy(pos, np.ones(shape, bool), M, W)
+    assert out.shape == shape + (M * M,) and not out.any()
+
+
 def test_numpy_batches_frames_like_scene_grids():
     rng = np.random.default_rng(7)
     frames = [dyadic_frame(rng, 7) for _ in range(4)]
