@@ -340,10 +340,14 @@ def log_interaction_potential(
     paths = jnp.asarray(paths)
     n = paths.shape[1]
     agent_mask = jnp.asarray(agent_mask, dtype=bool)
-    d2 = jnp.sum((paths[:, :, None, :] - paths[:, None, :, :]) ** 2, axis=-1)  # (H, N, N)
-    terms = jnp.log1p(-alpha * jnp.exp(-d2 / (2.0 * h**2)))
-    pairs = jnp.triu(jnp.ones((n, n), dtype=bool), k=1) & agent_mask[:, None] & agent_mask[None, :]
-    use = pairs[None] & jnp.asarray(step_mask, dtype=bool)[:, None, None]
+    if n < 2:
+        return jnp.zeros((), paths.dtype)
+    # the unordered pairs (i, i + k) for k = 1 .. N-1, by static slices: half the exp / log1p of
+    # the full (H, N, N) square, which dominated IGP's time on XLA CPU
+    diff = jnp.concatenate([paths[:, k:] - paths[:, :-k] for k in range(1, n)], axis=1)  # (H, N(N-1)/2, 2)
+    both = jnp.concatenate([agent_mask[k:] & agent_mask[:-k] for k in range(1, n)])
+    terms = jnp.log1p(-alpha * jnp.exp(-jnp.sum(diff**2, axis=-1) / (2.0 * h**2)))
+    use = both[None, :] & jnp.asarray(step_mask, dtype=bool)[:, None]
     return jnp.sum(jnp.where(use, terms, 0.0))
 
 
@@ -431,9 +435,12 @@ def _weigh_samples(goals, mean, samples, key_resample, agent_mask, alpha, h, hor
     """psi weights of joint ``samples`` over their first ``horizon`` steps, the points and the
     resampled set."""
     agent_mask = jnp.asarray(agent_mask, dtype=bool)
-    step_mask = jnp.arange(1, samples.shape[1] + 1) <= horizon
+    if isinstance(horizon, int):  # a static H: the steps past it are not computed at all
+        weighed, steps = samples[:, :horizon], jnp.ones(horizon, dtype=bool)
+    else:  # a traced H (igp_predict): every padded step, masked
+        weighed, steps = samples, jnp.arange(1, samples.shape[1] + 1) <= horizon
     log_psi = jax.vmap(log_interaction_potential, in_axes=(0, None, None, None, None))(
-        samples, agent_mask, step_mask, alpha, h
+        weighed, agent_mask, steps, alpha, h
     )
     log_w = log_psi - jax.scipy.special.logsumexp(log_psi)
     w = jnp.exp(log_w)
