@@ -119,16 +119,17 @@ class StepScores:
         p, s, t, _ = x.shape
         self.log_density = np.full((p, t), np.nan)
         self.hdr_level = np.full((p, t), np.nan)
-        valid = _step_mask(m, t)
-        for lo in range(0, p, chunk):
-            xs = np.swapaxes(x[lo : lo + chunk], 1, 2)  # (c, T, S, 2)
-            ys = np.nan_to_num(y[lo : lo + chunk])[:, :, None, :]  # (c, T, 1, 2)
-            at_truth = kde_log_density(xs, ys)[..., 0]  # (c, T)
-            at_samples = kde_log_density(xs)  # (c, T, S), each sample left out
-            level = np.mean(at_samples > at_truth[..., None], axis=-1)
-            v = valid[lo : lo + chunk]
-            self.log_density[lo : lo + chunk] = np.where(v, at_truth, np.nan)
-            self.hdr_level[lo : lo + chunk] = np.where(v, level, np.nan)
+        # only the (prediction, step) cells within the track: the KDEs past it are never read
+        cell_p, cell_t = np.nonzero(_step_mask(m, t))
+        rows = chunk * t
+        for lo in range(0, len(cell_p), rows):
+            ip, it = cell_p[lo : lo + rows], cell_t[lo : lo + rows]
+            xs = x[ip, :, it]  # (c, S, 2)
+            ys = y[ip, it][:, None, :]  # (c, 1, 2)
+            at_truth = kde_log_density(xs, ys)[..., 0]  # (c,)
+            at_samples = kde_log_density(xs)  # (c, S), each sample left out
+            self.log_density[ip, it] = at_truth
+            self.hdr_level[ip, it] = np.mean(at_samples > at_truth[..., None], axis=-1)
         self.truth_steps = m
 
 

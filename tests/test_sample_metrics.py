@@ -30,6 +30,16 @@ def test_kde_log_density_matches_scipy():
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
 
 
+def test_step_scores_do_not_depend_on_the_chunk():
+    """Cells are scored in chunks of ``chunk * T`` within-track (prediction, step) cells: a chunk
+    of one prediction's worth gives the same scores as one chunk for all."""
+    rng = np.random.default_rng(3)
+    x, y, m = _batch(rng)
+    one, many = sm.StepScores(x, y, m, chunk=1), sm.StepScores(x, y, m, chunk=len(m))
+    np.testing.assert_allclose(one.log_density, many.log_density, rtol=1e-12)
+    np.testing.assert_array_equal(one.hdr_level, many.hdr_level)
+
+
 def test_step_scores_match_loop_over_scipy():
     rng = np.random.default_rng(1)
     x, y, m = _batch(rng)
