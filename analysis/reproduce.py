@@ -93,6 +93,8 @@ def goal_inference_report(scene, config, fit, out_dir: Path) -> dict:
 
 
 def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
+    """The example forecast and the learned behaviour (Fig. 4), written to ``out_dir``; their
+    file names relative to it (``run.json`` stays true when the folder is moved or committed)."""
     import jax
 
     from crowdgp.analysis.figures import plot_forecast, plot_learned_behaviour
@@ -105,11 +107,11 @@ def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
         frame = int(frames[len(frames) // 2])
         fc = predict(fit, scene, frame, min(10, config.max_horizon), key=jax.random.key(config.predict_seed),
                      num_samples=config.num_samples, config=config)
-        paths.append(str(plot_forecast(scene, fc, out_dir / "example_prediction.png")))
+        paths.append(plot_forecast(scene, fc, out_dir / "example_prediction.png").name)
     centre = np.nanmean(scene.px[scene.present], axis=0)
     goal = int(np.argmin(scene.destinations_px[:, 1]))  # the goal "right above", as in Fig. 4
-    paths.append(str(plot_learned_behaviour(fit, goal, scene.destinations_px, centre, config.grid_size,
-                                            out_dir / "learned_behaviour.png", config.jitter)))
+    paths.append(plot_learned_behaviour(fit, goal, scene.destinations_px, centre, config.grid_size,
+                                        out_dir / "learned_behaviour.png", config.jitter).name)
     return paths
 
 

@@ -262,6 +262,8 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
     assert run["jobs"] == 2
     for key in ("seeds", "packages", "reused_stages", "sample_predictions"):
         assert key in run, key
+    # figures named relative to the folder, so run.json stays true when it is moved or committed
+    assert run["figures"] and all((out_dir / f).is_file() and "/" not in f for f in run["figures"])
     # the sample-based rows of issue 5 for the sampling method only
     sample_metrics = {"nll", "min_ade_20", "min_fde_20", "coverage_50", "coverage_90", "energy", "goal_accuracy"}
     assert {r.metric for r in table if r.method == "ours"} >= sample_metrics
