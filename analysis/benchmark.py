@@ -186,12 +186,22 @@ def bench_predict(scene, config: Config, repeats: int, fit, num_agents: int = 11
                    frame=int(crowd.frame))
 
 
-def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
-    """``crowdgp reproduce`` end to end in a fresh process, twice: first with an empty JAX
-    compilation cache (a fresh machine: every program compiles), then again with the cache that
-    run filled (a rerun); wall time, stage times and peak memory of each. The target is judged on
-    the second run, as the issue's targets are (medians *after compilation*: the programs are read
-    from the cache, while tracing and lowering still run); the first run is reported beside it."""
+def median_run(runs: list[dict]) -> dict:
+    """The run of median ``wall_s`` (the lower middle one of an even number): whose stage times
+    the report shows beside the median."""
+    if not runs:
+        raise ValueError("median_run needs at least one run")
+    return runs[int(np.argsort([r["wall_s"] for r in runs], kind="stable")[(len(runs) - 1) // 2])]
+
+
+def bench_reproduce(scene, config: Config, *, quick: bool = False, warm_runs: int = 3) -> dict:
+    """``crowdgp reproduce`` end to end in fresh processes: first with an empty JAX compilation
+    cache (a fresh machine: every program compiles), then ``warm_runs`` times with the cache that
+    run filled (reruns; one with ``quick``); wall time, stage times and peak memory of each. The
+    target is judged on the median of the reruns, as the issue's targets are (medians *after
+    compilation*: the programs are read from the cache, while tracing and lowering still run),
+    their min and max beside it (this machine's speed varies 1.5x within an hour, so one run says
+    little); the first run is reported beside them."""
     import subprocess
     import sys
     import tempfile
@@ -204,8 +214,8 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
         sets = [f"{k}={json.dumps(v)}" for k, v in config.to_dict().items() if v != default[k]]
         env = dict(os.environ, OPENBLAS_NUM_THREADS=os.environ.get("OPENBLAS_NUM_THREADS", "1"),
                    **{ENV: str(Path(tmp) / "jax-cache")})
-        for label in ("cold", "warm"):
-            out = Path(tmp) / label
+        for i, label in enumerate(["cold"] + ["warm"] * (1 if quick else max(1, warm_runs))):
+            out = Path(tmp) / f"{label}{i}"
             cmd = [sys.executable, "-c", "import sys; from crowdgp.cli import main; sys.exit(main())",
                    "reproduce", "--data", str(scene.source), "--out", str(out), "--no-progress", "--no-resume"]
             cmd += [a for kv in sets for a in ("--set", kv)]
@@ -217,11 +227,13 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False) -> dict:
             run = json.loads((out / "run.json").read_text())
             runs.append({"compile_cache": label, "wall_s": wall, "peak_memory_mib": run.get("peak_memory_mib"),
                          "jobs": run.get("jobs"), "stage_seconds": run.get("stage_seconds")})
-    cold, warm = runs
+    cold, warm = runs[0], runs[1:]
+    walls = [r["wall_s"] for r in warm]
+    judged = median_run(warm)
     target = "< 120 s end to end (MAP, both protocols, all methods; after compilation: compilation cache filled)"
-    return _result("reproduce", [warm["wall_s"]], None, None, target, bool(warm["wall_s"] < 120.0 and not quick),
-                   peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=warm["stage_seconds"],
-                   cold_cache_s=cold["wall_s"], cold_stage_seconds=cold["stage_seconds"], jobs=warm["jobs"],
+    return _result("reproduce", walls, None, None, target, bool(np.median(walls) < 120.0 and not quick),
+                   peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=judged["stage_seconds"],
+                   cold_cache_s=cold["wall_s"], cold_stage_seconds=cold["stage_seconds"], jobs=judged["jobs"],
                    runs=runs, quick=quick)
 
 
@@ -343,7 +355,7 @@ def _bench_predict(ctx: dict) -> dict:
 
 
 def _bench_reproduce(ctx: dict) -> dict:
-    return bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"])
+    return bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"], warm_runs=min(3, ctx["repeats"]))
 
 
 def _bench_nuts(ctx: dict) -> dict:
@@ -434,10 +446,14 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         if r.get("peak_memory_mib") is not None:
             extra.append(f"peak memory {r['peak_memory_mib']:.0f} MiB")
         if r.get("cold_cache_s") is not None:
-            extra.append(f"{r['jobs']} worker processes; the judged run read the compilation cache that a first "
-                         f"run (empty cache, every program compiled) filled: that first run took {r['cold_cache_s']:.1f} s")
+            warm = [x["wall_s"] for x in r.get("runs", [])[1:]]
+            extra.append(f"{r['jobs']} worker processes; {len(warm) or 1} judged run(s) read the compilation cache "
+                         f"that a first run (empty cache, every program compiled) filled: that first run took "
+                         f"{r['cold_cache_s']:.1f} s" + (f"; the judged runs took " + ", ".join(f"{w:.1f}" for w in warm)
+                                                         + " s" if warm else ""))
         if r.get("stage_seconds"):
-            extra.append("stages (judged run): " + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
+            extra.append("stages (the median judged run): "
+                         + ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_seconds"].items()))
         if r.get("cold_stage_seconds"):
             extra.append("stages (first run, empty cache): "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in r["cold_stage_seconds"].items()))

@@ -65,6 +65,19 @@ def test_benchmark_quick_cli(eth_dir, tmp_path):
     assert per_gp.count("\n| ") == 1 + len(nuts["full_run"]["per_gp"]) == 1 + 2 * 4
     rep = report["results"][3]
     assert rep["reference"] is None and rep["peak_memory_mib"] > 0 and rep["met"] is False
+    # quick: one run with an empty compilation cache, one rerun judged
+    assert [r["compile_cache"] for r in rep["runs"]] == ["cold", "warm"]
+    assert rep["crowdgp_median_s"] == rep["runs"][1]["wall_s"] and rep["cold_cache_s"] == rep["runs"][0]["wall_s"]
+
+
+@pytest.mark.parametrize("walls, picked", [([5.0], 0), ([3.0, 1.0, 2.0], 2), ([4.0, 1.0, 3.0, 2.0], 3)])
+def test_median_run_is_the_run_of_median_wall_time(walls, picked):
+    from crowdgp.analysis.benchmark import median_run
+
+    runs = [{"wall_s": w, "i": i} for i, w in enumerate(walls)]
+    assert median_run(runs)["i"] == picked
+    with pytest.raises(ValueError):
+        median_run([])
 
 
 @pytest.mark.parametrize("per_gp_axis, judged", [("x", 20.0), ("y", 4.0)])
