@@ -62,20 +62,6 @@ def occupancy_grid(
     )
 
 
-def _cell_onehots(positions: Array, present: Array, grid_size: int, window_px: float) -> tuple[Array, Array]:
-    """One-hot column and row cells of every (ego, other) pair: ``(K, K, M)`` each, float 0/1.
-
-    ``oa[i, j, a] = 1`` when other ``j`` lies in column ``a`` of ego ``i``'s window (and is a
-    present, finite agent other than ``i``); ``ob[i, j, b]`` likewise for rows. A cell count is
-    ``sum_j ob[i, j, b] * oa[i, j, a]``: a contraction instead of a scatter-add, which XLA on CPU
-    runs as one small batched matrix product (tested equal to :func:`occupancy_grid`).
-    """
-    k = positions.shape[-2]
-    offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
-    valid = present[..., :, None] & present[..., None, :] & ~jnp.eye(k, dtype=bool)
-    return offset_onehots(offset, valid & jnp.all(jnp.isfinite(offset), axis=-1), grid_size, window_px)
-
-
 def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float) -> tuple[Array, Array]:
     """One-hot first- and second-axis cells ``(..., M)`` of offsets ``(..., 2)`` (pixels) in an
     ego-centred window; ``valid (...)`` False rows are all zero in the first. Half-open cells, as
@@ -97,13 +83,11 @@ def frame_grids(
         positions: ``(K, 2)`` pixels (NaN where absent). present: ``(K,)`` bool.
 
     Returns:
-        ``(K, M*M)``; rows of absent agents are all zero.
+        ``(K, M*M)``; rows of absent agents are all zero. The one-sample case of
+        :func:`mean_frame_grids` (a contraction of one-hot cells instead of a scatter-add, tested
+        equal to :func:`occupancy_grid`).
     """
-    positions = jnp.asarray(positions)
-    present = jnp.asarray(present, dtype=bool)
-    oa, ob = _cell_onehots(positions, present, grid_size, window_px)
-    grids = jnp.einsum("ijb,ija->iba", ob, oa)  # (K, M_rows, M_cols): index a + M b
-    return grids.reshape(positions.shape[0], grid_size * grid_size)
+    return mean_frame_grids(jnp.asarray(positions)[None], present, grid_size, window_px)  # one sample
 
 
 def mean_frame_grids(
