@@ -107,7 +107,10 @@ def mean_frame_grids(
     by_agent = jnp.swapaxes(positions, 0, 1)  # (K, S, 2)
     offset = by_agent[None, :, :, :] - by_agent[:, None, :, :]  # (K_ego, K_other, S, 2)
     valid = present[:, None, :] & present[None, :, :] & ~jnp.eye(k, dtype=bool)[:, :, None]
-    oa, ob = offset_onehots(offset, valid & jnp.all(jnp.isfinite(offset), axis=-1), grid_size, window_px)
+    # no finiteness mask: a NaN or infinite offset coordinate matches no cell (compares false), so
+    # its one-hot is zero already (tested); one pass fewer per step, bit-identical rollouts, time
+    # within the noise (11-agent benchmark call: 12.2 / 12.6 ms before, 12.3 / 11.9 ms after)
+    oa, ob = offset_onehots(offset, valid, grid_size, window_px)
     pairs = (k, k * num_samples, grid_size)
     grids = jax.lax.dot_general(ob.reshape(pairs), oa.reshape(pairs), (((1,), (1,)), ((0,), (0,))))
     return grids.reshape(k, grid_size * grid_size) / num_samples
@@ -131,8 +134,8 @@ def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
     positions = np.asarray(positions, dtype=np.float64)
     present = np.asarray(present, dtype=bool)
     cell = window_px / grid_size
-    offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore"):  # NaN and inf - inf offsets: masked below
+        offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
         ab = np.floor((offset + window_px / 2.0) / cell)
     inside = np.all((ab >= 0) & (ab < grid_size), axis=-1)
     k = positions.shape[-2]

@@ -195,6 +195,22 @@ def test_absent_agents_neither_count_nor_get_a_grid():
     np.testing.assert_array_equal(g0, g)
 
 
+@pytest.mark.parametrize("bad", [[np.nan, 100.0], [100.0, np.nan], [np.inf, 100.0], [100.0, -np.inf],
+                                 [np.inf, np.inf]], ids=["nan x", "nan y", "inf x", "-inf y", "inf inf"])
+def test_a_present_agent_at_a_non_finite_position_matches_no_cell(bad):
+    """Present but at NaN or infinity: it counts in no grid and its own grid is empty, in the
+    one-hot contraction (no finiteness mask: non-finite offsets compare false with every cell),
+    the mean over samples, the NumPy twin and the scatter-add."""
+    pos = np.array([[100.0, 100.0], [105.0, 100.0], bad])
+    present = np.ones(3, bool)
+    want = np.stack([one_hot(2 + M * 2), one_hot(1 + M * 2), np.zeros(M * M)])
+    np.testing.assert_array_equal(both(pos, present), want)
+    np.testing.assert_array_equal(np.asarray(mean_frame_grids(np.stack([pos, pos]), present, M, W)), want)
+    for i in range(2):
+        others = present & (np.arange(3) != i)
+        np.testing.assert_array_equal(np.asarray(occupancy_grid(pos[i], pos, others, M, W)), want[i])
+
+
 # --------------------------------------------------------------------------- invariances
 
 

@@ -15,6 +15,7 @@ from crowdgp.inference.predict import predict
 from crowdgp.inference.rollout import condition_agents, simulate
 from crowdgp.inference.rollout_reference import draws_from_key, simulate_reference
 from crowdgp.models.gp import Collapsed, Hyper, collapse, predict_one
+from crowdgp.models.grids import mean_frame_grids
 from scenes import write_scene
 
 from crowdgp.config import Config
@@ -135,6 +136,28 @@ def test_simulate_equals_numpy_reference(crowd_scene, grid_mode, num_draws):
     np.testing.assert_array_equal(np.asarray(out.used_prior), ref.used_prior)
     n = feats.num_agents
     assert len(np.unique(goals[:, :n])) > 1  # the goal draws are not all the same
+
+
+@pytest.mark.parametrize(("samples", "num_draws"), [(100, 1), (100, 100)], ids=["S=100 K=1", "S=100 K=S"])
+def test_simulate_equals_numpy_reference_at_the_benchmark_size(tmp_path, samples, num_draws):
+    """The oracle check at the benchmarked shapes (11 agents padded to 16, S >= 100, ~10 pairs and
+    up to 16 distinct grids each; only H is short): XLA:CPU picks its fused kernels (YNNPACK) by
+    shape, so the small crowd above does not vouch for the compiled program of a real call."""
+    scene = make_scene(tmp_path / "scene", crowd_tracks(seed=5, num=11, steps=14, spread=1.2))
+    crowd = observe_crowd(scene, int(scene.frames[11]), robot=2, robot_goal=1)
+    feats = crowd_features(crowd, M, W)
+    assert feats.current.shape[0] == 16 and feats.own.inputs.shape[1] == 16
+    hyper, key, horizon = hand_hyper(num_draws), jax.random.key(7), 3
+    out = run(hyper, feats, key, horizon=horizon, samples=samples)
+    goals, eps = draws_from_key(key, out.goal_posterior, feats.known_goal, horizon=horizon,
+                                num_samples=samples)
+    np.testing.assert_array_equal(goals, out.goals)
+    ref = simulate_reference(hyper, feats, eps, goals, horizon=horizon, grid_mode="mean", grid_size=M,
+                             window_px=W, jitter=JITTER)
+    np.testing.assert_allclose(np.asarray(out.samples), ref.samples, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(out.goal_posterior), ref.goal_posterior, rtol=0, atol=1e-10)
+    grids = np.asarray(mean_frame_grids(np.asarray(out.samples)[:, 0], feats.agent_mask, M, W))
+    assert 0 < grids[: feats.num_agents].sum() and np.any(grids != np.round(grids))  # crowded, fractional
 
 
 def test_reference_with_training_pairs(crowd_scene):
