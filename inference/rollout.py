@@ -49,12 +49,13 @@ from crowdgp.models.gp import (
     Posterior,
     collapsed_noise,
     condition,
-    masked_cov,
+    masked_noisy,
     mvn_log_density,
     predict_one,
     within_group_log_density,
 )
 from crowdgp.models.grids import frame_grids, mean_frame_grids
+from crowdgp.models.kernels import se_ard_from_squared_differences, se_ard_matrix, squared_differences
 
 GRID_MODES = ("mean", "per_sample", "frozen")
 
@@ -139,23 +140,24 @@ def condition_agents(
 
 
 def _condition_collapsed(h: Hyper, x: Array, ybar: Array, counts: Array, ss: Array, mask: Array,
-                         jitter: float, train: Collapsed | None) -> tuple[Posterior, Array]:
+                         jitter: float, train: Collapsed | None, sq_diff: Array) -> tuple[Posterior, Array]:
     """One GP conditioned on an agent's collapsed own pairs (and ``train``'s), and eq. 4 of the
     own pairs alone (the goal likelihood of eq. 5), from one Cholesky factorisation when ``train``
-    is ``None``.
+    is ``None``. ``sq_diff (U, U, D)``: :func:`squared_differences` of ``x`` with itself, shared
+    by the agent's GPs.
 
     The raw pairs carry noise ``sigma_n^2 + jitter`` each, so a group of ``n_k`` carries
-    ``(sigma_n^2 + jitter) / n_k`` (``masked_cov`` adds ``jitter`` itself): exactly the raw
+    ``(sigma_n^2 + jitter) / n_k`` (``masked_noisy`` adds ``jitter`` itself): exactly the raw
     computation of :func:`condition` / :func:`mvn_log_density`, with ``U`` instead of ``P`` rows.
     """
     n = jnp.where(mask, counts, 1.0)
     noise = (h.sigma_n**2 + jitter) / n - jitter
     own = Collapsed(x, ybar, counts, ss, mask)
 
-    def factor(xx, yy, nn, mm):
+    def factor(xx, k, yy, nn, mm):
         # one triangular solve L^-1, then (K + noise)^-1 = L^-T L^-1 and alpha by products: 30 %
         # faster on XLA CPU than two cho_solve calls (2.1 vs 2.8 ms for 128 GPs of U = 32)
-        cov = masked_cov(h, xx, nn, mm, jitter)
+        cov = masked_noisy(k, nn, mm, jitter)
         chol = jnp.linalg.cholesky(cov)
         r = jnp.where(mm, yy - h.mean, 0.0)
         chol_inv = solve_triangular(chol, jnp.eye(xx.shape[0], dtype=cov.dtype), lower=True)
@@ -164,7 +166,7 @@ def _condition_collapsed(h: Hyper, x: Array, ybar: Array, counts: Array, ss: Arr
         alpha = jnp.where(mm, inverse @ r, 0.0)
         return Posterior(h, xx, mm, chol, alpha, inverse), r
 
-    post, r = factor(x, ybar, noise, mask)
+    post, r = factor(x, se_ard_from_squared_differences(sq_diff, h.sigma_f, h.lengthscale), ybar, noise, mask)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(post.chol)))
     ll = -0.5 * jnp.dot(r, post.alpha) - 0.5 * logdet - 0.5 * jnp.sum(mask) * LOG_2PI
     ll = jnp.where(jnp.isfinite(ll), ll, -jnp.inf) + within_group_log_density(h, own, jitter)
@@ -172,37 +174,50 @@ def _condition_collapsed(h: Hyper, x: Array, ybar: Array, counts: Array, ss: Arr
         xx = jnp.concatenate([train.inputs, x])
         yy = jnp.concatenate([train.mean, ybar])
         nn = jnp.concatenate([collapsed_noise(h, train), noise])
-        post, _ = factor(xx, yy, nn, jnp.concatenate([train.mask, mask]))
+        post, _ = factor(xx, se_ard_matrix(xx, xx, h.sigma_f, h.lengthscale), yy, nn,
+                         jnp.concatenate([train.mask, mask]))
     return post, ll
 
 
 def condition_collapsed(hyper: Hyper, own: CollapsedPairs, train: Collapsed | None,
                         jitter: float) -> tuple[Posterior, Array]:
     """:func:`condition_agents` and :func:`goal_log_likelihood` on collapsed pairs: a Posterior of
-    batch ``(N, G, 2)`` and the ``(N, G)`` log likelihood (``hyper``: batch ``(G, 2)``)."""
+    batch ``(N, G, 2)`` and the ``(N, G)`` log likelihood (``hyper``: batch ``(G, 2)``). The
+    squared differences of each agent's own grids are computed once, for all its GPs."""
+    sq = jax.vmap(lambda x: squared_differences(x, x))(own.inputs)  # (N, U, U, D)
     if train is None:
-        fn = lambda h, x, y, c, s, m: _condition_collapsed(h, x, y, c, s, m, jitter, None)  # noqa: E731
-        fn = jax.vmap(fn, in_axes=(0, None, 1, None, 1, None))  # axes
-        fn = jax.vmap(fn, in_axes=(0, None, None, None, None, None))  # goals
-        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))  # agents
-        post, ll = fn(hyper, own.inputs, own.mean, own.counts, own.within_ss, own.mask)
+        fn = lambda h, x, y, c, s, m, q: _condition_collapsed(h, x, y, c, s, m, jitter, None, q)  # noqa: E731
+        fn = jax.vmap(fn, in_axes=(0, None, 1, None, 1, None, None))  # axes
+        fn = jax.vmap(fn, in_axes=(0, None, None, None, None, None, None))  # goals
+        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0, 0))  # agents
+        post, ll = fn(hyper, own.inputs, own.mean, own.counts, own.within_ss, own.mask, sq)
     else:
-        fn = lambda h, tr, x, y, c, s, m: _condition_collapsed(h, x, y, c, s, m, jitter, tr)  # noqa: E731
-        fn = jax.vmap(fn, in_axes=(0, 0, None, 1, None, 1, None))
-        fn = jax.vmap(fn, in_axes=(0, 0, None, None, None, None, None))
-        fn = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0))
-        post, ll = fn(hyper, train, own.inputs, own.mean, own.counts, own.within_ss, own.mask)
+        fn = lambda h, tr, x, y, c, s, m, q: _condition_collapsed(h, x, y, c, s, m, jitter, tr, q)  # noqa: E731
+        fn = jax.vmap(fn, in_axes=(0, 0, None, 1, None, 1, None, None))
+        fn = jax.vmap(fn, in_axes=(0, 0, None, None, None, None, None, None))
+        fn = jax.vmap(fn, in_axes=(None, None, 0, 0, 0, 0, 0, 0))
+        post, ll = fn(hyper, train, own.inputs, own.mean, own.counts, own.within_ss, own.mask, sq)
     return post, jnp.sum(ll, axis=-1)
 
 
-def predict_shared_grid(posts: Posterior, grid: Array) -> tuple[Array, Array]:
+def predict_shared_grid(posts: Posterior, grid: Array, own_inputs: Array | None = None) -> tuple[Array, Array]:
     """:func:`~crowdgp.models.gp.predict_one` of every GP of batch ``(K, N, G, 2)`` at its agent's
     grid ``grid`` ``(N, D)``: ``(K, N, G, 2)`` latent means and variances, as whole-array
     expressions (half the time of the nested ``vmap`` on XLA CPU: 0.20 vs 0.36-0.49 ms per step
-    at N = 11 padded to 16, G = 4, U = 32, measured side by side)."""
+    at N = 11 padded to 16, G = 4, U = 32, measured side by side).
+
+    ``own_inputs (N, U, D)``: the inputs every GP of an agent was conditioned on, when they are
+    the same for all (own pairs only): the squared differences to the grid are then computed once
+    per agent, and each GP only contracts them with its ``1 / l^2``
+    (:func:`~crowdgp.models.kernels.se_ard_from_squared_differences`)."""
     h = posts.hyper
-    r = (posts.inputs - grid[None, :, None, None, None, :]) / h.lengthscale[..., None, :]  # (K,N,G,2,U,D)
-    ks = h.sigma_f[..., None] ** 2 * jnp.exp(-0.5 * jnp.sum(r * r, axis=-1))
+    if own_inputs is not None:
+        sq = (own_inputs - grid[:, None, :]) ** 2  # (N, U, D)
+        sq = sq[None, :, None, None]  # (1, N, 1, 1, U, D)
+    else:
+        sq = (posts.inputs - grid[None, :, None, None, None, :]) ** 2  # (K, N, G, 2, U, D)
+    inv_sq = 1.0 / jnp.square(h.lengthscale)  # (K, N, G, 2, D)
+    ks = h.sigma_f[..., None] ** 2 * jnp.exp(-0.5 * jnp.einsum("...ud,...d->...u", sq, inv_sq))
     ks = jnp.where(posts.mask, ks, 0.0)  # (K, N, G, 2, U)
     mean = h.mean + jnp.sum(ks * posts.alpha, axis=-1)
     var = h.sigma_f**2 - jnp.einsum("...u,...uv,...v->...", ks, posts.inverse, ks)
@@ -274,11 +289,13 @@ def simulate(
         # the N = 11 benchmark crowd on XLA CPU)
 
         num_goals = jnp.shape(hyper.sigma_f)[1]
+        # conditioned on its own pairs only, every GP of an agent reads the same inputs
+        own_inputs = feats.own.inputs if feats.own is not None and train is None else None
         choice = (jax.nn.one_hot(draw_of_sample, num_draws, dtype=feats.current.dtype)[:, None, :, None]
                   * jax.nn.one_hot(goals, num_goals, dtype=feats.current.dtype)[:, :, None, :])  # (S,N,K,G)
 
         def predictive(grid):  # grid (N, D), the one every sample reads -> mean, var (S, N, 2)
-            mean, var = predict_shared_grid(posts, grid)  # (K, N, G, 2)
+            mean, var = predict_shared_grid(posts, grid, own_inputs)  # (K, N, G, 2)
             pick = lambda t: jnp.einsum("snkg,knga->sna", choice, t)  # noqa: E731
             return pick(mean), pick(var)
 

@@ -105,7 +105,12 @@ def collapse(inputs: NDArray, targets: NDArray, size: int | None = None) -> Coll
 
 
 def masked_cov(hyper: Hyper, x: Array, noise_var: Array, mask: Array, jitter: float) -> Array:
-    k = se_ard_matrix(x, x, hyper.sigma_f, hyper.lengthscale)
+    return masked_noisy(se_ard_matrix(x, x, hyper.sigma_f, hyper.lengthscale), noise_var, mask, jitter)
+
+
+def masked_noisy(k: Array, noise_var: Array, mask: Array, jitter: float) -> Array:
+    """``K + diag(noise_var + jitter)`` over the masked entries of a kernel matrix ``k (n, n)``;
+    padded rows and columns are those of the identity."""
     mm = mask[:, None] & mask[None, :]
     k = jnp.where(mm, k, 0.0)
     diag = jnp.where(mask, noise_var + jitter, 1.0)

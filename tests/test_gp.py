@@ -475,6 +475,29 @@ def test_gram_kernel_equals_exact_differences():
     assert np.array_equal(fast, fast.T) and np.all(np.diag(fast) == 1.7**2) and fast[7, 3] == 1.7**2
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 24), st.sampled_from([1, 4, 16]))
+def test_kernel_from_squared_differences_equals_exact_and_sklearn(seed, n, dim):
+    """The shared-differences form (one contraction with 1 / l^2 per GP) = the exact differences of
+    se_ard_matrix and scikit-learn's kernel, on count grids and on fractional (mean) grids, for
+    every GP of a batch that shares the inputs."""
+    from crowdgp.models.kernels import se_ard_from_squared_differences, squared_differences
+
+    rng = np.random.default_rng(seed)
+    x1 = rng.integers(0, 4, size=(n, dim)).astype(float)
+    x2 = np.concatenate([x1[: n // 2], rng.integers(0, 400, size=(3, dim)) / 100.0])  # repeats + fractions
+    sigma_f, ls = rng.uniform(0.5, 4.0, size=3), rng.uniform(0.05, 50.0, size=(3, dim))
+    sq = squared_differences(x1, x2)
+    fast = jax.vmap(se_ard_from_squared_differences, in_axes=(None, 0, 0))(sq, sigma_f, ls)  # (3, n, m)
+    for b in range(3):
+        # rounding of the exponent q is ~1e-16 q, so the relative error of exp(-q / 2) grows with q
+        # (1e-13 at q ~ 700, where the kernel is ~1e-150)
+        exact = se_ard_matrix(x1, x2, sigma_f[b], ls[b])
+        np.testing.assert_allclose(fast[b], exact, rtol=1e-12, atol=1e-300)
+        ref = (kernels.ConstantKernel(sigma_f[b] ** 2, "fixed") * kernels.RBF(ls[b], "fixed"))(x1, x2)
+        np.testing.assert_allclose(fast[b], ref, rtol=1e-12, atol=1e-300)
+
+
 @pytest.mark.parametrize("n_real", [25, 40])
 def test_analytic_gradient_equals_reverse_mode(n_real):
     """GPML eq. 5.9 in the custom VJP of mvn_log_density = JAX's reverse mode through Cholesky,

@@ -12,7 +12,7 @@ from crowdgp.inference.features import crowd_features, group_bucket
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.inference.ours_predictor import OursPredictor
 from crowdgp.inference.predict import predict
-from crowdgp.inference.rollout import condition_agents, simulate
+from crowdgp.inference.rollout import condition_agents, condition_collapsed, predict_shared_grid, simulate
 from crowdgp.inference.rollout_reference import draws_from_key, simulate_reference
 from crowdgp.models.gp import Collapsed, Hyper, collapse, predict_one
 from crowdgp.models.grids import mean_frame_grids
@@ -225,6 +225,28 @@ def test_conditioned_gp_matches_scikit_learn(crowd_scene):
                 np.testing.assert_allclose(np.asarray(variances[i, g, a]), std_sk**2, rtol=1e-7, atol=1e-9)
                 checked += 1
     assert checked >= 2 * G
+
+
+def test_shared_grid_predictive_equals_predict_one_of_every_gp(crowd_scene):
+    """predict_shared_grid, with the agent's own inputs shared by its GPs (squared differences once
+    per agent) and without (per GP), = predict_one of each conditioned GP at a fractional grid."""
+    crowd = observe_crowd(crowd_scene, int(crowd_scene.frames[8]))
+    feats = crowd_features(crowd, M, W)
+    rng = np.random.default_rng(9)
+    hyper = hand_hyper(2)._replace(lengthscale=jnp.asarray(rng.uniform(0.3, 6.0, (2, G, 2, D))))
+    posts, _ = jax.vmap(lambda h: condition_collapsed(h, feats.own, None, JITTER))(hyper)  # (K, N, G, 2)
+    grid = jnp.asarray(feats.grid_now + rng.integers(0, 7, feats.grid_now.shape) / 6.0)  # mean-grid values
+    shared = predict_shared_grid(posts, grid, jnp.asarray(feats.own.inputs))
+    general = predict_shared_grid(posts, grid)
+    one = jax.vmap(predict_one, in_axes=(0, None))  # axes
+    one = jax.vmap(one, in_axes=(0, None))  # goals
+    one = jax.vmap(one, in_axes=(0, 0))  # agents
+    per_gp = jax.vmap(one, in_axes=(0, None))(posts, grid)  # draws
+    n = feats.num_agents
+    for fast in (shared, general):
+        for got, want in zip(fast, per_gp):
+            np.testing.assert_allclose(np.asarray(got)[:, :n], np.asarray(want)[:, :n], rtol=1e-12, atol=1e-12)
+    assert float(jnp.std(per_gp[0][:, :n])) > 0.1  # the grids move the means: not a constant
 
 
 def test_one_step_moments_match_the_analytic_predictive(tmp_path):
