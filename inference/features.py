@@ -160,11 +160,13 @@ def crowd_features(
     pair_grids = np.zeros((n_pad, p_pad, d))
     pair_vel = np.zeros((n_pad, p_pad, 2))
     pair_mask = np.zeros((n_pad, p_pad), bool)
-    for i in range(n):
-        cols = np.flatnonzero(pair_ok[i])[-max_pairs:] if counts[i] else np.zeros(0, int)
-        pair_grids[i, : len(cols)] = grids[i, cols]
-        pair_vel[i, : len(cols)] = vel[i, cols]
-        pair_mask[i, : len(cols)] = True
+    # keep each agent's last max_pairs pairs (at most max_pairs of its pairs come at or after them)
+    keep = pair_ok & (np.cumsum(pair_ok[:, ::-1], axis=1)[:, ::-1] <= max_pairs)
+    rows, cols = np.nonzero(keep)
+    slots = (np.cumsum(keep, axis=1) - 1)[rows, cols]  # order among the agent's kept pairs
+    pair_grids[rows, slots] = grids[rows, cols]
+    pair_vel[rows, slots] = vel[rows, cols]
+    pair_mask[rows, slots] = True
 
     current = np.full((n_pad, 2), FAR_AWAY)
     current[:n] = crowd.history_px[:, -1]

@@ -137,14 +137,15 @@ def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
     with np.errstate(invalid="ignore"):  # NaN and inf - inf offsets: masked below
         offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
         ab = np.floor((offset + window_px / 2.0) / cell)
-    inside = np.all((ab >= 0) & (ab < grid_size), axis=-1)
+    # NaN and infinite offsets fail these comparisons: no separate finiteness mask is needed
+    a, b = ab[..., 0], ab[..., 1]
+    inside = (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
     k = positions.shape[-2]
     valid = inside & present[..., None, :] & present[..., :, None] & ~np.eye(k, dtype=bool)
-    valid &= np.all(np.isfinite(offset), axis=-1)
     cells = grid_size * grid_size
     # count by bincount over (ego row, cell): 2x faster than summing a (..., K, K, M^2) one-hot
     rows = int(np.prod(valid.shape[:-1]))  # every (..., ego) grid
     ego_row = np.arange(rows).reshape(valid.shape[:-1])[..., None]  # (..., K_ego, 1)
-    index = (ego_row * cells + ab[..., 0] + grid_size * ab[..., 1])[valid].astype(np.int64)
+    index = (ego_row * cells + a + grid_size * b)[valid].astype(np.int64)
     counts = np.bincount(index, minlength=rows * cells)
     return counts.reshape(valid.shape[:-1] + (cells,)).astype(np.float64)
