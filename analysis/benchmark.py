@@ -82,6 +82,15 @@ def carried_results(previous: dict | None, results: list[dict], quick: bool) -> 
     return sorted(results + carried, key=lambda r: order.get(r["name"], len(order)))
 
 
+def carried_scaling(previous: dict | None, quick: bool) -> list[dict]:
+    """The prediction scaling rows of ``previous`` (an earlier ``benchmarks.json``), each marked
+    ``carried_over: True``, for a run that skips the study (``--no-scaling``): the file it updates
+    keeps them. Nothing is carried into or out of a ``--quick`` run."""
+    if not previous or bool(previous.get("quick")) != bool(quick):
+        return []
+    return [dict(r, carried_over=True) for r in previous.get("prediction_scaling", [])]
+
+
 def bench_map_fit(scene, config: Config, repeats: int) -> dict:
     import warnings
 
@@ -296,7 +305,7 @@ def prediction_scaling(scene, config: Config, fit, repeats: int, *, quick: bool 
             rows.append({"factor": factor, "value": v, "N": p["N"], "S": p["S"], "H": p["H"],
                          "padded_agents": int(feats.current.shape[0]), "median_s": float(np.median(times)),
                          "min_s": float(np.min(times)), "max_s": float(np.max(times)),
-                         "first_call_s": first})
+                         "first_call_s": first, "measured_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
     return rows
 
 
@@ -393,12 +402,14 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
     ctx = {"scene": scene, "config": config, "repeats": repeats, "quick": quick,
            "fit": train(scene, config).fit, "nuts_posterior": nuts_posterior}
     results = [bench(ctx) for bench in (BENCHES if benches is None else benches)]
+    previous_file = out_dir / "benchmarks.json"
+    previous = json.loads(previous_file.read_text()) if previous_file.exists() else None
     if benches is not None:  # --only: keep the other targets of the file this run updates
-        previous = out_dir / "benchmarks.json"
-        results = carried_results(json.loads(previous.read_text()) if previous.exists() else None,
-                                  results, quick)
-    scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick,
-                                    grid=scaling_grid) if scaling else []
+        results = carried_results(previous, results, quick)
+    if scaling:
+        scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick, grid=scaling_grid)
+    else:  # --no-scaling: keep the study of the file this run updates
+        scale_rows = carried_scaling(previous, quick)
     report = {"machine": machine(), "versions": package_versions(), "repeats": repeats,
               "quick": quick, "results": results, "prediction_scaling": scale_rows}
     if training:
@@ -463,9 +474,14 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         if extra:
             lines.append(f"\n- {r['name']}: " + "; ".join(extra))
     if scale_rows:
-        write_text(out_dir / "prediction_scaling.csv", _scaling_csv(scale_rows))
-        plot_scaling(scale_rows, out_dir / "prediction_scaling.png")
-        lines += ["", "## Prediction time against N, S, H", "",
+        carried = any(r.get("carried_over") for r in scale_rows)
+        if not carried:  # a carried study's csv and figure are those already beside the file
+            write_text(out_dir / "prediction_scaling.csv", _scaling_csv(scale_rows))
+            plot_scaling(scale_rows, out_dir / "prediction_scaling.png")
+        when = sorted({r["measured_utc"] for r in scale_rows if r.get("measured_utc")})
+        note = ([f"Not measured in this run (--no-scaling): carried over from the earlier run of this file"
+                 f"{', measured ' + when[0] if when else ''}.", ""] if carried else [])
+        lines += ["", "## Prediction time against N, S, H", ""] + note + [
                   "Algorithm 1 (goals marginalised, mean grids), synthetic crowds, one factor varied around "
                   "N = 11, S = 100, H = 20. Agents are padded to the next power of two (at least 4).", "",
                   "| varied | N | S | H | padded N | median ms [min, max] | first call s (compiles a new shape) |",

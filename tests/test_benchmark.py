@@ -36,6 +36,15 @@ def test_predict_bench_and_scaling_report(eth_scene, tmp_path):
     assert "| predict |" in md and "Prediction time against N, S, H" in md
     assert (tmp_path / "prediction_scaling.png").read_bytes()[:8] == PNG_MAGIC
     assert (tmp_path / "prediction_scaling.csv").read_text().splitlines()[0].startswith("factor,value,N,S,H")
+    # a later run that measures nothing (--only of other targets, --no-scaling) keeps both
+    figure, table = (tmp_path / "prediction_scaling.png").read_bytes(), (tmp_path / "prediction_scaling.csv").read_text()
+    again = benchmark.run_benchmarks(eth_scene, cfg, tmp_path, repeats=1, quick=True, benches=[], scaling=False)
+    assert [dict(x, carried_over=True) for x in rows] == again["prediction_scaling"]
+    assert again["results"] == [dict(r, carried_over=True)]
+    assert (tmp_path / "prediction_scaling.png").read_bytes() == figure
+    assert (tmp_path / "prediction_scaling.csv").read_text() == table
+    md = (tmp_path / "benchmarks.md").read_text()
+    assert "Not measured in this run (--no-scaling): carried over" in md and "| N | 5 |" in md
 
 
 def test_synthetic_crowd_has_neighbours(eth_scene):
@@ -120,3 +129,11 @@ def test_only_carries_the_other_targets_of_the_file_it_updates():
     assert all(r["carried_over"] for i, r in enumerate(out) if i != 2)
     assert carried_results(old, new, quick=True) == new  # a quick run never mixes with a full one
     assert carried_results(None, new, quick=False) == new
+
+
+def test_no_scaling_carries_the_study_of_the_file_it_updates():
+    from crowdgp.analysis.benchmark import carried_scaling
+
+    old = {"quick": False, "prediction_scaling": [{"factor": "N", "value": 2}, {"factor": "H", "value": 1}]}
+    assert carried_scaling(old, quick=False) == [dict(r, carried_over=True) for r in old["prediction_scaling"]]
+    assert carried_scaling(old, quick=True) == [] and carried_scaling(None, quick=False) == []
