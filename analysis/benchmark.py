@@ -185,14 +185,18 @@ def bench_predict(scene, config: Config, repeats: int, fit, num_agents: int = 11
                                    num_samples=100)
 
     def ref_call():
-        rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
-                              grid_size=cfg.grid_size, window_px=cfg.window_px, jitter=cfg.jitter)
+        return rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
+                                     grid_size=cfg.grid_size, window_px=cfg.window_px, jitter=cfg.jitter)
 
     ref_times = _timeit(ref_call, max(1, repeats // 2))
+    # the timed fast path against the oracle on the same draws, at this very shape
+    n = crowd.num_agents
+    _, same_draws = pred.rollout(crowd, 20, jax.random.key(1))
+    oracle_gap = float(np.max(np.abs(np.asarray(same_draws.samples)[:, :, :n] - ref_call().samples[:, :, :n])))
     reference = "plain NumPy loop implementation of Algorithm 1 (the tests' oracle)"
     return _result("predict", ours, reference, ref_times, "< 5 ms per call (N=11, S=100, H=20)",
-                   bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(crowd.num_agents),
-                   frame=int(crowd.frame))
+                   bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(n),
+                   frame=int(crowd.frame), oracle_max_abs_px=oracle_gap)
 
 
 def median_run(runs: list[dict]) -> dict:
@@ -454,6 +458,9 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                          f"scikit-learn, worst GP: {r['min_log_marginal_gap']:+.2g}")
         if "compile_s" in r:
             extra.append(f"compile (first call) {r['compile_s']:.2f} s")
+        if "oracle_max_abs_px" in r:
+            extra.append(f"samples of the timed program against the oracle on the same draws: largest "
+                         f"difference {r['oracle_max_abs_px']:.1e} px")
         if r.get("peak_memory_mib") is not None:
             extra.append(f"peak memory {r['peak_memory_mib']:.0f} MiB")
         if r.get("cold_cache_s") is not None:

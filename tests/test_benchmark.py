@@ -27,6 +27,7 @@ def test_predict_bench_and_scaling_report(eth_scene, tmp_path):
     assert 0 < r["crowdgp_min_s"] <= r["crowdgp_median_s"] <= r["crowdgp_max_s"]
     assert r["ratio"] == pytest.approx(r["reference_median_s"] / r["crowdgp_median_s"])
     assert r["compile_s"] > 0 and isinstance(r["met"], bool)
+    assert 0 <= r["oracle_max_abs_px"] < 1e-8  # the timed program computes Algorithm 1
     rows = report["prediction_scaling"]
     assert [(x["factor"], x["value"]) for x in rows] == [("N", 2), ("N", 5), ("H", 1), ("H", 3)]
     assert [x["padded_agents"] for x in rows] == [4, 8, 16, 16]
