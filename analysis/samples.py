@@ -46,28 +46,29 @@ FORMAT_VERSION = 1
 SAMPLE_METRICS = ("nll", "min_ade_20", "min_fde_20", "energy", "coverage_50", "coverage_90")
 METRIC_UNITS = {"nll": "nats", "min_ade_20": "m", "min_fde_20": "m", "energy": "m",
                 "coverage_50": "fraction", "coverage_90": "fraction", "goal_accuracy": "fraction"}
-_KEYS = ("protocol", "method", "scenario", "robot_id", "agent_id", "t0_frame")
+class _Key(NamedTuple):
+    """Which prediction a record belongs to (the key columns of ``samples.nc``)."""
 
-
-class _Pred(NamedTuple):
     protocol: str
     method: str
     scenario: int
     robot_id: int
     agent_id: int
     t0_frame: int
+
+
+_KEYS = _Key._fields
+
+
+class _Pred(NamedTuple):
+    key: _Key
     truth_steps: int
     samples_m: NDArray[np.float64]  # (S, H, 2)
     truth_m: NDArray[np.float64]  # (H, 2)
 
 
 class _Goal(NamedTuple):
-    protocol: str
-    method: str
-    scenario: int
-    robot_id: int
-    agent_id: int
-    t0_frame: int
+    key: _Key
     true_goal: int
     posterior: NDArray[np.float64]  # (G,)
 
@@ -101,8 +102,9 @@ class SampleCollector:
             col = scene.ped_index(int(crowd.agent_ids[i]))
             truth = np.full((hmax, 2), np.nan)
             truth[:m] = scene.world[item.frame_index + 1 : item.frame_index + 1 + m, col]
-            self.preds.append(_Pred(item.protocol, item.method, item.scenario, item.robot_id,
-                                    int(crowd.agent_ids[i]), item.t0_frame, m, world[:, :, i], truth))
+            key = _Key(item.protocol, item.method, item.scenario, item.robot_id, int(crowd.agent_ids[i]),
+                       item.t0_frame)
+            self.preds.append(_Pred(key, m, world[:, :, i], truth))
         if pred.goal_posterior is None:
             return
         post = np.asarray(pred.goal_posterior, np.float64)
@@ -113,8 +115,8 @@ class SampleCollector:
                 continue
             goal = self._true_goal.get(int(aid), -1)
             if goal >= 0:
-                self.goals.append(_Goal(item.protocol, item.method, item.scenario, item.robot_id,
-                                        int(aid), item.t0_frame, goal, post[i]))
+                key = _Key(item.protocol, item.method, item.scenario, item.robot_id, int(aid), item.t0_frame)
+                self.goals.append(_Goal(key, goal, post[i]))
 
     def dataset(self, data_hash: str) -> xr.Dataset:
         """Everything kept, as the ``samples.nc`` Dataset (see the module docstring)."""
@@ -129,11 +131,11 @@ class SampleCollector:
                 "truth_m": (("prediction", "step", "xy"), np.stack([p.truth_m for p in self.preds]),
                             {"units": "m", "long_name": "true future position (NaN past the track)"}),
                 "truth_steps": ("prediction", np.asarray([p.truth_steps for p in self.preds], np.int64)),
-                **{k: ("prediction", _column([getattr(p, k) for p in self.preds])) for k in _KEYS},
+                **{k: ("prediction", _column([getattr(p.key, k) for p in self.preds])) for k in _KEYS},
                 "goal_posterior": (("goal_record", "goal"),
                                    np.stack([r.posterior for r in self.goals]) if self.goals else np.zeros((0, g))),
                 "goal_true": ("goal_record", np.asarray([r.true_goal for r in self.goals], np.int64)),
-                **{f"goal_{k}": ("goal_record", _column([getattr(r, k) for r in self.goals])) for k in _KEYS},
+                **{f"goal_{k}": ("goal_record", _column([getattr(r.key, k) for r in self.goals])) for k in _KEYS},
             },
             coords={"sample": np.arange(s), "step": np.arange(1, h + 1), "xy": ["x", "y"], "goal": np.arange(g)},
         )
