@@ -99,7 +99,9 @@ def mean_frame_grids(
     and neighbours; counts are integers, so the sum is exact and equals the mean of the per-sample
     grids bit for bit. The pairs are laid out ego-major, ``(K_ego, K_other * S)``, so that the
     contraction is one batched product over a contiguous axis (1.5x faster on XLA CPU than over
-    ``(S, K_other)`` at S = 100, K = 16).
+    ``(S, K_other)`` at S = 100, K = 16). The one-hots are int8 and the counts int32 (exact up
+    to 2^31 pairs): an eighth of the memory of float64 one-hots; the 11-agent benchmark call was
+    faster in 5 of 7 alternating pairs of runs (median paired difference -0.4 ms of ~7 ms).
     """
     positions = jnp.asarray(positions)
     num_samples, k = positions.shape[:2]
@@ -112,8 +114,9 @@ def mean_frame_grids(
     # within the noise (11-agent benchmark call: 12.2 / 12.6 ms before, 12.3 / 11.9 ms after)
     oa, ob = offset_onehots(offset, valid, grid_size, window_px)
     pairs = (k, k * num_samples, grid_size)
-    grids = jax.lax.dot_general(ob.reshape(pairs), oa.reshape(pairs), (((1,), (1,)), ((0,), (0,))))
-    return grids.reshape(k, grid_size * grid_size) / num_samples
+    counts = jax.lax.dot_general(ob.reshape(pairs).astype(jnp.int8), oa.reshape(pairs).astype(jnp.int8),
+                                 (((1,), (1,)), ((0,), (0,))), preferred_element_type=jnp.int32)
+    return counts.reshape(k, grid_size * grid_size).astype(positions.dtype) / num_samples
 
 
 @functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))
