@@ -62,15 +62,18 @@ def occupancy_grid(
     )
 
 
-def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float) -> tuple[Array, Array]:
+def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float,
+                   dtype=None) -> tuple[Array, Array]:
     """One-hot first- and second-axis cells ``(..., M)`` of offsets ``(..., 2)`` (pixels) in an
     ego-centred window; ``valid (...)`` False rows are all zero in the first. Half-open cells, as
     :func:`cell_of`; an offset outside the window (or NaN) matches no cell. Counts are
-    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``)."""
+    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``). ``dtype``:
+    of the one-hots (default the offsets')."""
+    dtype = offset.dtype if dtype is None else dtype
     ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
     cells = jnp.arange(grid_size, dtype=offset.dtype)
-    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(offset.dtype)
-    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
+    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(dtype)
+    ob = (ab[..., 1, None] == cells).astype(dtype)
     return oa, ob
 
 
@@ -112,10 +115,10 @@ def mean_frame_grids(
     # no finiteness mask: a NaN or infinite offset coordinate matches no cell (compares false), so
     # its one-hot is zero already (tested); one pass fewer per step, bit-identical rollouts, time
     # within the noise (11-agent benchmark call: 12.2 / 12.6 ms before, 12.3 / 11.9 ms after)
-    oa, ob = offset_onehots(offset, valid, grid_size, window_px)
+    oa, ob = offset_onehots(offset, valid, grid_size, window_px, dtype=jnp.int8)
     pairs = (k, k * num_samples, grid_size)
-    counts = jax.lax.dot_general(ob.reshape(pairs).astype(jnp.int8), oa.reshape(pairs).astype(jnp.int8),
-                                 (((1,), (1,)), ((0,), (0,))), preferred_element_type=jnp.int32)
+    counts = jax.lax.dot_general(ob.reshape(pairs), oa.reshape(pairs), (((1,), (1,)), ((0,), (0,))),
+                                 preferred_element_type=jnp.int32)
     return counts.reshape(k, grid_size * grid_size).astype(positions.dtype) / num_samples
 
 
@@ -137,10 +140,10 @@ def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
     positions = np.asarray(positions, dtype=np.float64)
     present = np.asarray(present, dtype=bool)
     cell = window_px / grid_size
-    with np.errstate(invalid="ignore"):  # NaN and inf - inf offsets: masked below
+    with np.errstate(invalid="ignore"):  # NaN and inf - inf offsets
         offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
         ab = np.floor((offset + window_px / 2.0) / cell)
-    # NaN and infinite offsets fail these comparisons: no separate finiteness mask is needed
+    # non-finite offsets fail these comparisons: no separate finiteness mask is needed
     a, b = ab[..., 0], ab[..., 1]
     inside = (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
     k = positions.shape[-2]
