@@ -151,17 +151,16 @@ def crowd_features(
 
     pair_ok = crowd.observed[:, :-1] & crowd.observed[:, 1:]  # (N, T-1)
     vel = np.diff(np.where(crowd.observed[..., None], crowd.history_px, 0.0), axis=1)
-    # each agent's latest (at most max_pairs) pairs, packed to the front of its row
-    counts = np.minimum(pair_ok.sum(axis=1), max_pairs)
-    p_real = int(counts.max()) if n else 0
+    # each agent's latest (at most max_pairs) pairs, packed to the front of its row: those with at
+    # most max_pairs of its pairs at or after them
+    keep = pair_ok & (np.cumsum(pair_ok[:, ::-1], axis=1)[:, ::-1] <= max_pairs)
+    p_real = int(keep.sum(axis=1).max()) if n else 0
     p_pad = pair_bucket(p_real, max_pairs)
     n_pad = bucket(n, min_agents)
     d = grid_size * grid_size
     pair_grids = np.zeros((n_pad, p_pad, d))
     pair_vel = np.zeros((n_pad, p_pad, 2))
     pair_mask = np.zeros((n_pad, p_pad), bool)
-    # keep each agent's last max_pairs pairs (at most max_pairs of its pairs come at or after them)
-    keep = pair_ok & (np.cumsum(pair_ok[:, ::-1], axis=1)[:, ::-1] <= max_pairs)
     rows, cols = np.nonzero(keep)
     slots = (np.cumsum(keep, axis=1) - 1)[rows, cols]  # order among the agent's kept pairs
     pair_grids[rows, slots] = grids[rows, cols]
