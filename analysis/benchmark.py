@@ -184,15 +184,18 @@ def bench_predict(scene, config: Config, repeats: int, fit, num_agents: int = 11
     goals, eps = rr.draws_from_key(jax.random.key(1), out.goal_posterior, feats.known_goal, horizon=20,
                                    num_samples=100)
 
+    reference_out = []
+
     def ref_call():
-        return rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
-                                     grid_size=cfg.grid_size, window_px=cfg.window_px, jitter=cfg.jitter)
+        reference_out[:] = [rr.simulate_reference(pred.hyper, feats, eps, goals, horizon=20, grid_mode="mean",
+                                                  grid_size=cfg.grid_size, window_px=cfg.window_px,
+                                                  jitter=cfg.jitter)]
 
     ref_times = _timeit(ref_call, max(1, repeats // 2))
-    # the timed fast path against the oracle on the same draws, at this very shape
+    # the timed fast path against the oracle on the same draws (the last timed oracle call's), at this shape
     n = crowd.num_agents
     _, same_draws = pred.rollout(crowd, 20, jax.random.key(1))
-    oracle_gap = float(np.max(np.abs(np.asarray(same_draws.samples)[:, :, :n] - ref_call().samples[:, :, :n])))
+    oracle_gap = float(np.max(np.abs(np.asarray(same_draws.samples)[:, :, :n] - reference_out[0].samples[:, :, :n])))
     reference = "plain NumPy loop implementation of Algorithm 1 (the tests' oracle)"
     return _result("predict", ours, reference, ref_times, "< 5 ms per call (N=11, S=100, H=20)",
                    bool(np.median(ours) < 5e-3), compile_s=compile_s, num_agents=int(n),
