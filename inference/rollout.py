@@ -211,16 +211,14 @@ def predict_shared_grid(posts: Posterior, grid: Array, own_inputs: Array | None 
     per agent, and each GP only contracts them with its ``1 / l^2``
     (:func:`~crowdgp.models.kernels.se_ard_from_squared_differences`)."""
     h = posts.hyper
-    if own_inputs is not None:  # one per agent, read by all its draws, goals and axes
+    if own_inputs is not None:
         sq = (own_inputs - grid[:, None, :]) ** 2  # (N, U, D)
-        batch_axes = (None, 0, None, None)
-    else:  # one per GP
+        sq = sq[None, :, None, None]  # (1, N, 1, 1, U, D)
+    else:
         sq = (posts.inputs - grid[None, :, None, None, None, :]) ** 2  # (K, N, G, 2, U, D)
-        batch_axes = (0, 0, 0, 0)
-    kernel = lambda hh, q: se_ard_from_squared_differences(q, hh.sigma_f, hh.lengthscale)  # noqa: E731
-    for axis in reversed(batch_axes):  # draws, agents, goals, axes of the hyperparameters
-        kernel = jax.vmap(kernel, in_axes=(0, axis))
-    ks = jnp.where(posts.mask, kernel(h, sq), 0.0)  # (K, N, G, 2, U)
+    inv_sq = 1.0 / jnp.square(h.lengthscale)  # (K, N, G, 2, D)
+    ks = h.sigma_f[..., None] ** 2 * jnp.exp(-0.5 * jnp.einsum("...ud,...d->...u", sq, inv_sq))
+    ks = jnp.where(posts.mask, ks, 0.0)  # (K, N, G, 2, U)
     mean = h.mean + jnp.sum(ks * posts.alpha, axis=-1)
     var = h.sigma_f**2 - jnp.einsum("...u,...uv,...v->...", ks, posts.inverse, ks)
     return mean, jnp.maximum(var, 0.0)
