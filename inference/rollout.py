@@ -216,6 +216,8 @@ def predict_shared_grid(posts: Posterior, grid: Array, own_inputs: Array | None 
         sq = sq[None, :, None, None]  # (1, N, 1, 1, U, D)
     else:
         sq = (posts.inputs - grid[None, :, None, None, None, :]) ** 2  # (K, N, G, 2, U, D)
+    # the formula of kernels.se_ard_from_squared_differences, written out on the whole batch: that
+    # function vmapped over it lowers to another contraction for some padded shapes (3e-13 px apart)
     inv_sq = 1.0 / jnp.square(h.lengthscale)  # (K, N, G, 2, D)
     ks = h.sigma_f[..., None] ** 2 * jnp.exp(-0.5 * jnp.einsum("...ud,...d->...u", sq, inv_sq))
     ks = jnp.where(posts.mask, ks, 0.0)  # (K, N, G, 2, U)
