@@ -62,18 +62,17 @@ def occupancy_grid(
     )
 
 
-def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float,
-                   dtype=None) -> tuple[Array, Array]:
+def offset_onehots(offset: Array, valid: Array, grid_size: int,
+                   window_px: float) -> tuple[Array, Array]:
     """One-hot first- and second-axis cells ``(..., M)`` of offsets ``(..., 2)`` (pixels) in an
     ego-centred window; ``valid (...)`` False rows are all zero in the first. Half-open cells, as
     :func:`cell_of`; an offset outside the window (or NaN) matches no cell. Counts are
-    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``). ``dtype``:
-    of the one-hots (default the offsets')."""
-    dtype = offset.dtype if dtype is None else dtype
+    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``): the
+    residual model's heading-frame grids (the rollout's mean grid packs counts in words)."""
     ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
     cells = jnp.arange(grid_size, dtype=offset.dtype)
-    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(dtype)
-    ob = (ab[..., 1, None] == cells).astype(dtype)
+    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(offset.dtype)
+    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
     return oa, ob
 
 
@@ -87,7 +86,7 @@ def frame_grids(
 
     Returns:
         ``(K, M*M)``; rows of absent agents are all zero. The one-sample case of
-        :func:`mean_frame_grids` (a contraction of one-hot cells instead of a scatter-add, tested
+        :func:`mean_frame_grids` (cell counts packed in words instead of a scatter-add, tested
         equal to :func:`occupancy_grid`).
     """
     return mean_frame_grids(jnp.asarray(positions)[None], present, grid_size, window_px)  # one sample
@@ -98,28 +97,52 @@ def mean_frame_grids(
 ) -> Array:
     """Mean over samples of :func:`frame_grids`: ``(S, K, 2)``, ``(K,)`` -> ``(K, M*M)``.
 
-    Line 8 of Algorithm 1 (the mean grid the next step reads), as one contraction over samples
-    and neighbours; counts are integers, so the sum is exact and equals the mean of the per-sample
-    grids bit for bit. The pairs are laid out ego-major, ``(K_ego, K_other * S)``, so that the
-    contraction is one batched product over a contiguous axis (1.5x faster on XLA CPU than over
-    ``(S, K_other)`` at S = 100, K = 16). The one-hots are int8 and the counts int32 (exact up
-    to 2^31 pairs): an eighth of the memory of float64 one-hots; the 11-agent benchmark call was
-    faster in 5 of 7 alternating pairs of runs (median paired difference -0.4 ms of ~7 ms).
+    Line 8 of Algorithm 1 (the mean grid the next step reads). The counts are integers, summed
+    exactly, so the result is the mean of the per-sample grids to the last bit of the division by
+    S (compiled, XLA makes that division a product with the rounded ``1 / S``, as it would for
+    the per-sample grids).
+
+    How they are summed: an agent has at most ``K - 1`` neighbours in a cell of one sample, which
+    fits a field of ``b = bit_length(K - 1)`` bits. Each (ego, neighbour, sample) pair writes
+    ``1 << (b * cell)`` into an unsigned word of ``64 // b`` fields (32-bit words without x64),
+    and the neighbours are summed in the words: no field can carry into the next. The fields of
+    each (ego, sample) word are then unpacked and summed over samples in int32. Every step works on
+    ``K * K * S`` numbers, where one-hot cells and their contraction made ``2 M`` per pair: at
+    S = 100, K = 16 (the 11-agent benchmark) 48-50 us per step against 155-160 us for the int8
+    one-hot contraction it replaced, in the same run of a 20-step scan, with the same grids. More
+    cells than one word holds (``M * M * b`` above the word's bits) go to several words, selected
+    per pair.
     """
     positions = jnp.asarray(positions)
     num_samples, k = positions.shape[:2]
+    num_cells = grid_size * grid_size
+    word = jax.dtypes.canonicalize_dtype(jnp.uint64)
+    bits = max(1, (k - 1).bit_length())  # a field holds one sample's count of a cell, <= K - 1
+    per_word = jnp.iinfo(word).bits // bits
+    num_words = -(-num_cells // per_word)
+
     present = jnp.broadcast_to(jnp.asarray(present, dtype=bool), positions.shape[:-1]).T  # (K, S)
     by_agent = jnp.swapaxes(positions, 0, 1)  # (K, S, 2)
-    offset = by_agent[None, :, :, :] - by_agent[:, None, :, :]  # (K_ego, K_other, S, 2)
+    offset = by_agent[:, None] - by_agent[None, :]  # (K_other, K_ego, S, 2): other minus ego
     valid = present[:, None, :] & present[None, :, :] & ~jnp.eye(k, dtype=bool)[:, :, None]
-    # no finiteness mask: a NaN or infinite offset coordinate matches no cell (compares false), so
-    # its one-hot is zero already (tested); one pass fewer per step, bit-identical rollouts, time
-    # within the noise (11-agent benchmark call: 12.2 / 12.6 ms before, 12.3 / 11.9 ms after)
-    oa, ob = offset_onehots(offset, valid, grid_size, window_px, dtype=jnp.int8)
-    pairs = (k, k * num_samples, grid_size)
-    counts = jax.lax.dot_general(ob.reshape(pairs), oa.reshape(pairs), (((1,), (1,)), ((0,), (0,))),
-                                 preferred_element_type=jnp.int32)
-    return counts.reshape(k, grid_size * grid_size).astype(positions.dtype) / num_samples
+    ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
+    a, b = ab[..., 0], ab[..., 1]
+    # a NaN or infinite offset fails these comparisons, so it matches no cell (tested)
+    inside = valid & (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
+    cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)  # (K_other, K_ego, S)
+    one, zero = jnp.ones((), word), jnp.zeros((), word)
+    if num_words == 1:
+        ones = jnp.where(inside, one << (bits * cell), zero)[..., None]
+    else:
+        in_word = cell // per_word
+        hit = inside[..., None] & (in_word[..., None] == jnp.arange(num_words, dtype=word))
+        ones = jnp.where(hit, (one << (bits * (cell - per_word * in_word)))[..., None], zero)
+    packed = jnp.sum(ones, axis=0, dtype=word)  # (K_ego, S, words): neighbours summed per field
+    shifts = (bits * jnp.arange(per_word)).astype(word)
+    fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)
+    per_sample = fields.reshape(k, num_samples, num_words * per_word)[..., :num_cells]
+    counts = jnp.sum(per_sample.astype(jnp.int32), axis=1)  # (K, M*M), exact up to 2^31
+    return counts.astype(positions.dtype) / num_samples
 
 
 @functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))

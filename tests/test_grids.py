@@ -41,6 +41,7 @@ from crowdgp.scene import read_scene
 
 M, W = 4, 80.0  # the paper's grid: cells of 20 px
 _frame_grids_jit = jax.jit(frame_grids, static_argnames=("grid_size", "window_px"))
+_mean_grids_jit = jax.jit(mean_frame_grids, static_argnames=("grid_size", "window_px"))
 CONFIG = Config()
 
 
@@ -296,6 +297,51 @@ def test_mean_grid_over_samples_is_the_mean_of_the_per_sample_grids():
     mean = np.asarray(mean_frame_grids(pos, present, M, W))
     assert mean.shape == (9, M * M) and per_sample.sum() > 0
     np.testing.assert_array_equal(mean, per_sample.mean(axis=0))
+
+
+def crowded_samples(rng, num_samples, k, grid_size, window_px=W):
+    """``(S, K, 2)`` positions on a 1/4 px lattice (exact in float32 too): the first half of the
+    crowd at one point per sample (each of them counts all the others of that half in one cell:
+    the fullest fields), a quarter on cell edges, the rest spread over the window."""
+    cell = window_px / grid_size
+    pos = rng.integers(0, int(window_px * 6), size=(num_samples, k, 2)) / 4.0
+    pos[:, : max(2, k // 2)] = 100.0 + rng.integers(0, int(cell * 4), size=(num_samples, 1, 2)) / 4.0
+    pos[:, k - k // 4:] = 100.0 + rng.integers(-grid_size, grid_size, size=(num_samples, k // 4, 2)) * cell
+    return pos
+
+
+@pytest.mark.parametrize(("k", "grid_size", "num_samples"), [
+    (1, 4, 9), (2, 4, 1), (3, 3, 9), (15, 4, 300), (16, 4, 300), (17, 4, 300), (16, 1, 9),
+    (16, 8, 9), (17, 3, 1), (33, 4, 9), (65, 4, 300), (65, 8, 9)])
+def test_packed_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
+    """The cell counts summed in packed words (fields of bit_length(K - 1) bits, one or several
+    words per pair) equal the NumPy twin's per-sample grids averaged: crowd sizes at the field-width
+    steps (16 -> 17, 32 -> 33, 64 -> 65), grids of 1 to 64 cells (one word to several), and a half
+    of the crowd in one cell, so that fields are full."""
+    rng = np.random.default_rng(100 * k + 10 * grid_size + num_samples)
+    pos = crowded_samples(rng, num_samples, k, grid_size)
+    present = rng.random(k) < 0.9
+    present[: max(2, k // 2)] = True
+    counts = np.stack([frame_grids_numpy(p, present, grid_size, W) for p in pos]).sum(axis=0)
+    assert counts.max() >= num_samples * (min(k, max(2, k // 2)) - 1)  # the half at one point
+    got = np.asarray(_mean_grids_jit(pos, present, grid_size=grid_size, window_px=W))
+    # compiled, XLA divides by S as a product with the rounded 1 / S (1 ulp): the counts are exact
+    np.testing.assert_array_equal(np.round(got * num_samples), counts)
+    np.testing.assert_allclose(got, counts / num_samples, rtol=3e-16, atol=0)
+
+
+@pytest.mark.parametrize("k", [3, 16, 17])
+def test_packed_mean_grid_in_float32_uses_32_bit_words(k):
+    """Without x64 the words are uint32 (fewer fields each): the same counts."""
+    rng = np.random.default_rng(k)
+    pos = crowded_samples(rng, 50, k, M)
+    present = np.ones(k, bool)
+    counts = np.stack([frame_grids_numpy(p, present, M, W) for p in pos]).sum(axis=0)
+    with jax.enable_x64(False):
+        got = jax.jit(mean_frame_grids, static_argnums=(2, 3))(jnp.asarray(pos, jnp.float32), present, M, W)
+        assert got.dtype == jnp.float32
+    assert counts.max() >= k // 2 * 50 - 50
+    np.testing.assert_array_equal(np.round(np.asarray(got, np.float64) * 50), counts)
 
 
 @pytest.mark.parametrize("shape", [(0,), (3, 0), (2, 1)], ids=["no agent", "frames without agents", "one agent"])
