@@ -62,17 +62,18 @@ def occupancy_grid(
     )
 
 
-def offset_onehots(offset: Array, valid: Array, grid_size: int,
-                   window_px: float) -> tuple[Array, Array]:
+def offset_onehots(offset: Array, valid: Array, grid_size: int, window_px: float,
+                   dtype=None) -> tuple[Array, Array]:
     """One-hot first- and second-axis cells ``(..., M)`` of offsets ``(..., 2)`` (pixels) in an
     ego-centred window; ``valid (...)`` False rows are all zero in the first. Half-open cells, as
     :func:`cell_of`; an offset outside the window (or NaN) matches no cell. Counts are
-    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``): the
-    residual model's heading-frame grids (the rollout's mean grid packs counts in words)."""
+    ``einsum("...jb,...ja->...ba", ob, oa)`` over neighbours ``j`` (index ``a + M b``). ``dtype``:
+    of the one-hots (default the offsets')."""
+    dtype = offset.dtype if dtype is None else dtype
     ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
     cells = jnp.arange(grid_size, dtype=offset.dtype)
-    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(offset.dtype)
-    ob = (ab[..., 1, None] == cells).astype(offset.dtype)
+    oa = ((ab[..., 0, None] == cells) & valid[..., None]).astype(dtype)
+    ob = (ab[..., 1, None] == cells).astype(dtype)
     return oa, ob
 
 
@@ -100,49 +101,77 @@ def mean_frame_grids(
     Line 8 of Algorithm 1 (the mean grid the next step reads). The counts are integers, summed
     exactly, so the result is the mean of the per-sample grids to the last bit of the division by
     S (compiled, XLA makes that division a product with the rounded ``1 / S``, as it would for
-    the per-sample grids).
-
-    How they are summed: an agent has at most ``K - 1`` neighbours in a cell of one sample, which
-    fits a field of ``b = bit_length(K - 1)`` bits. Each (ego, neighbour, sample) pair writes
-    ``1 << (b * cell)`` into an unsigned word of ``64 // b`` fields (32-bit words without x64),
-    and the neighbours are summed in the words: no field can carry into the next. The fields of
-    each (ego, sample) word are then unpacked and summed over samples in int32. Every step works on
-    ``K * K * S`` numbers, where one-hot cells and their contraction made ``2 M`` per pair: at
-    S = 100, K = 16 (the 11-agent benchmark) 48-50 us per step against 155-160 us for the int8
-    one-hot contraction it replaced, in the same run of a 20-step scan, with the same grids. More
-    cells than one word holds (``M * M * b`` above the word's bits) go to several words, selected
-    per pair.
+    the per-sample grids). Two exact ways to count, picked by shape: :func:`_packed_counts` where
+    one machine word holds a field per cell (``M * M * bit_length(K - 1) <= 64``: K <= 16 agents
+    at M = 4), else :func:`_onehot_counts`. Same integers either way (tested); timings in each.
     """
     positions = jnp.asarray(positions)
     num_samples, k = positions.shape[:2]
-    num_cells = grid_size * grid_size
-    word = jax.dtypes.canonicalize_dtype(jnp.uint64)
-    bits = max(1, (k - 1).bit_length())  # a field holds one sample's count of a cell, <= K - 1
-    per_word = jnp.iinfo(word).bits // bits
-    num_words = -(-num_cells // per_word)
-
     present = jnp.broadcast_to(jnp.asarray(present, dtype=bool), positions.shape[:-1]).T  # (K, S)
     by_agent = jnp.swapaxes(positions, 0, 1)  # (K, S, 2)
     offset = by_agent[:, None] - by_agent[None, :]  # (K_other, K_ego, S, 2): other minus ego
     valid = present[:, None, :] & present[None, :, :] & ~jnp.eye(k, dtype=bool)[:, :, None]
+    # no finiteness mask: a NaN or infinite offset fails every cell comparison, so it matches no
+    # cell (tested)
+    count = _packed_counts if _fields_fit_a_word(k, grid_size) else _onehot_counts
+    counts = count(offset, valid, grid_size, window_px)  # (K_ego, M*M) int32, exact to 2^31 pairs
+    return counts.astype(positions.dtype) / num_samples
+
+
+def _word():
+    """The widest unsigned integer type JAX gives: uint64 with x64, else uint32."""
+    return jax.dtypes.canonicalize_dtype(jnp.uint64)
+
+
+def _field_bits(k: int) -> int:
+    """Bits of a field that holds one sample's count of a cell: at most ``K - 1`` neighbours."""
+    return max(1, (k - 1).bit_length())
+
+
+def _fields_fit_a_word(k: int, grid_size: int) -> bool:
+    return grid_size * grid_size * _field_bits(k) <= jnp.iinfo(_word()).bits
+
+
+def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float) -> Array:
+    """Cell counts summed over neighbours and samples in packed words.
+
+    Args: ``offset (K_other, K_ego, S, 2)`` pixels, ``valid (K_other, K_ego, S)``. Returns
+    ``(K_ego, M*M)`` int32. Each pair writes ``1 << (b * cell)`` into one unsigned word of
+    ``M * M`` fields of ``b = bit_length(K - 1)`` bits, and the neighbours are summed in the words:
+    no field can carry into the next. Each (ego, sample) word is then unpacked and summed over
+    samples in int32. A step works on ``K * K * S`` numbers, where one-hot cells made ``2 M`` per
+    pair: at S = 100, K = 16 (the 11-agent benchmark) 42-43 us per step against 144-151 us for
+    :func:`_onehot_counts` in the same run of a 20-step scan; at S = 1000, 445 against 1306 us.
+    Several words a pair (K >= 17 at M = 4) were slower than the one-hots (585 vs 552 us at
+    K = 32, 14.2 vs 8.4 ms at K = 128), so those shapes take :func:`_onehot_counts`.
+    """
+    word, bits = _word(), _field_bits(offset.shape[0])
+    num_cells = grid_size * grid_size
     ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
     a, b = ab[..., 0], ab[..., 1]
-    # a NaN or infinite offset fails these comparisons, so it matches no cell (tested)
     inside = valid & (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
-    cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)  # (K_other, K_ego, S)
-    one, zero = jnp.ones((), word), jnp.zeros((), word)
-    if num_words == 1:
-        ones = jnp.where(inside, one << (bits * cell), zero)[..., None]
-    else:
-        in_word = cell // per_word
-        hit = inside[..., None] & (in_word[..., None] == jnp.arange(num_words, dtype=word))
-        ones = jnp.where(hit, (one << (bits * (cell - per_word * in_word)))[..., None], zero)
-    packed = jnp.sum(ones, axis=0, dtype=word)  # (K_ego, S, words): neighbours summed per field
-    shifts = (bits * jnp.arange(per_word)).astype(word)
-    fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)
-    per_sample = fields.reshape(k, num_samples, num_words * per_word)[..., :num_cells]
-    counts = jnp.sum(per_sample.astype(jnp.int32), axis=1)  # (K, M*M), exact up to 2^31
-    return counts.astype(positions.dtype) / num_samples
+    cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)
+    ones = jnp.where(inside, jnp.ones((), word) << (bits * cell), jnp.zeros((), word))
+    packed = jnp.sum(ones, axis=0, dtype=word)  # (K_ego, S): neighbours summed per field
+    shifts = (bits * jnp.arange(num_cells)).astype(word)
+    fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)  # (K_ego, S, M*M)
+    return jnp.sum(fields.astype(jnp.int32), axis=1, dtype=jnp.int32)
+
+
+def _onehot_counts(offset: Array, valid: Array, grid_size: int, window_px: float) -> Array:
+    """Cell counts as a contraction of int8 one-hot cells over neighbours and samples.
+
+    Same arguments and result as :func:`_packed_counts`. Laid out ego-major, ``(K_ego, K_other *
+    S)``, so the contraction is one batched product over a contiguous axis (1.5x faster on XLA CPU
+    than over ``(S, K_other)`` at S = 100, K = 16); int8 one-hots contracted into int32 counts.
+    """
+    k, num_samples = offset.shape[1], offset.shape[2]
+    oa, ob = offset_onehots(jnp.swapaxes(offset, 0, 1), jnp.swapaxes(valid, 0, 1), grid_size,
+                            window_px, dtype=jnp.int8)
+    pairs = (k, offset.shape[0] * num_samples, grid_size)
+    counts = jax.lax.dot_general(ob.reshape(pairs), oa.reshape(pairs), (((1,), (1,)), ((0,), (0,))),
+                                 preferred_element_type=jnp.int32)
+    return counts.reshape(k, grid_size * grid_size)
 
 
 @functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))

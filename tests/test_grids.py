@@ -23,6 +23,7 @@ from crowdgp.models.features import (
     training_pairs,
     true_goals,
 )
+from crowdgp.models import grids
 from crowdgp.models.grids import (
     cell_of,
     frame_grids,
@@ -310,29 +311,51 @@ def crowded_samples(rng, num_samples, k, grid_size, window_px=W):
     return pos
 
 
+def pair_offsets(pos, present):
+    """``(S, K, 2)``, ``(K,)`` -> offsets ``(K_other, K_ego, S, 2)`` and their validity, the
+    layout the cell counters of :mod:`crowdgp.models.grids` take."""
+    by_agent = np.swapaxes(pos, 0, 1)
+    k, s = by_agent.shape[:2]
+    valid = present[:, None] & present[None, :] & ~np.eye(k, dtype=bool)
+    return by_agent[:, None] - by_agent[None, :], np.broadcast_to(valid[..., None], (k, k, s))
+
+
 @pytest.mark.parametrize(("k", "grid_size", "num_samples"), [
     (1, 4, 9), (2, 4, 1), (3, 3, 9), (15, 4, 300), (16, 4, 300), (17, 4, 300), (16, 1, 9),
-    (16, 8, 9), (17, 3, 1), (33, 4, 9), (65, 4, 300), (65, 8, 9)])
-def test_packed_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
-    """The cell counts summed in packed words (fields of bit_length(K - 1) bits, one or several
-    words per pair) equal the NumPy twin's per-sample grids averaged: crowd sizes at the field-width
-    steps (16 -> 17, 32 -> 33, 64 -> 65), grids of 1 to 64 cells (one word to several), and a half
-    of the crowd in one cell, so that fields are full."""
+    (16, 8, 9), (17, 3, 1), (33, 4, 9), (65, 3, 300), (65, 2, 9), (65, 8, 9)])
+def test_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
+    """Both cell counters (packed words where a word holds the fields: 16 fields of 4 bits at
+    K = 16, 9 of 7 bits at K = 65, M = 3; int8 one-hots always) and the mean grid equal the NumPy
+    twin's per-sample grids: crowd sizes at the field-width steps (16 -> 17, 32 -> 33, 64 -> 65),
+    1 to 64 cells, and half of the crowd at one point, so that fields are full."""
     rng = np.random.default_rng(100 * k + 10 * grid_size + num_samples)
     pos = crowded_samples(rng, num_samples, k, grid_size)
     present = rng.random(k) < 0.9
     present[: max(2, k // 2)] = True
     counts = np.stack([frame_grids_numpy(p, present, grid_size, W) for p in pos]).sum(axis=0)
     assert counts.max() >= num_samples * (min(k, max(2, k // 2)) - 1)  # the half at one point
-    got = np.asarray(_mean_grids_jit(pos, present, grid_size=grid_size, window_px=W))
-    # compiled, XLA divides by S as a product with the rounded 1 / S (1 ulp): the counts are exact
-    np.testing.assert_array_equal(np.round(got * num_samples), counts)
-    np.testing.assert_allclose(got, counts / num_samples, rtol=3e-16, atol=0)
+    offset, valid = pair_offsets(pos, present)
+    counters = [grids._onehot_counts] + [grids._packed_counts] * grids._fields_fit_a_word(k, grid_size)
+    for counter in counters:
+        got = jax.jit(counter, static_argnums=(2, 3))(offset, valid, grid_size, W)
+        assert got.dtype == jnp.int32
+        np.testing.assert_array_equal(np.asarray(got), counts, err_msg=counter.__name__)
+    mean = np.asarray(_mean_grids_jit(pos, present, grid_size=grid_size, window_px=W))
+    # compiled, XLA divides by S as a product with the rounded 1 / S (1 ulp)
+    np.testing.assert_allclose(mean, counts / num_samples, rtol=3e-16, atol=0)
 
 
-@pytest.mark.parametrize("k", [3, 16, 17])
-def test_packed_mean_grid_in_float32_uses_32_bit_words(k):
-    """Without x64 the words are uint32 (fewer fields each): the same counts."""
+def test_the_packed_counter_takes_the_shapes_a_word_holds():
+    assert grids._fields_fit_a_word(16, 4) and not grids._fields_fit_a_word(17, 4)
+    assert grids._fields_fit_a_word(65, 3) and not grids._fields_fit_a_word(16, 5)
+    with jax.enable_x64(False):
+        assert grids._fields_fit_a_word(4, 4) and not grids._fields_fit_a_word(5, 4)
+
+
+@pytest.mark.parametrize("k", [3, 4, 5, 16])
+def test_mean_grid_in_float32_packs_32_bit_words(k):
+    """Without x64 the words are uint32 (8 fields of 4 bits, so 16 cells packed up to K = 4,
+    one-hots above): the same counts."""
     rng = np.random.default_rng(k)
     pos = crowded_samples(rng, 50, k, M)
     present = np.ones(k, bool)
