@@ -138,12 +138,15 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     Args: ``offset (K_other, K_ego, S, 2)`` pixels, ``valid (K_other, K_ego, S)``. Returns
     ``(K_ego, M*M)`` int32. Each pair writes ``1 << (b * cell)`` into one unsigned word of
     ``M * M`` fields of ``b = bit_length(K - 1)`` bits, and the neighbours are summed in the words:
-    no field can carry into the next. Each (ego, sample) word is then unpacked and summed over
-    samples in int32. A step works on ``K * K * S`` numbers, where one-hot cells made ``2 M`` per
-    pair: at S = 100, K = 16 (the 11-agent benchmark) 42-43 us per step against 144-151 us for
-    :func:`_onehot_counts` in the same run of a 20-step scan; at S = 1000, 445 against 1306 us.
-    Several words a pair (K >= 17 at M = 4) were slower than the one-hots (585 vs 552 us at
-    K = 32, 14.2 vs 8.4 ms at K = 128), so those shapes take :func:`_onehot_counts`.
+    no field can carry into the next. The fields of each (ego, sample) word are then spread into
+    ``g`` words whose slots are wide enough for ``S (K - 1)`` (:func:`_spread`: at K = 16, S = 100
+    four words of four 16-bit slots), summed over samples and unpacked. A step works on
+    ``K * K * S`` numbers, where one-hot cells made ``2 M`` per pair. At S = 100, K = 16 (the
+    11-agent benchmark), in one run of a 20-step scan: 36-38 us per step, 41-43 us when each
+    sample's fields were unpacked and summed in int32, 140-148 us for :func:`_onehot_counts`.
+    At S = 1000 the unpacked form took 445 us against 1306 us. Several words a pair (K >= 17 at
+    M = 4) were slower than the one-hots (585 vs 552 us at K = 32, 14.2 vs 8.4 ms at K = 128),
+    so those shapes take :func:`_onehot_counts`.
     """
     word, bits = _word(), _field_bits(offset.shape[0])
     num_cells = grid_size * grid_size
@@ -153,9 +156,29 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)
     ones = jnp.where(inside, jnp.ones((), word) << (bits * cell), jnp.zeros((), word))
     packed = jnp.sum(ones, axis=0, dtype=word)  # (K_ego, S): neighbours summed per field
-    shifts = (bits * jnp.arange(num_cells)).astype(word)
-    fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)  # (K_ego, S, M*M)
-    return jnp.sum(fields.astype(jnp.int32), axis=1, dtype=jnp.int32)
+    # the samples are summed in the words too, after spreading the fields apart: part r holds
+    # fields r, r + g, r + 2g, ... in slots of g * b bits, wide enough for S (K - 1)
+    g, slots, need = _spread(num_cells, bits, packed.shape[1] * (offset.shape[0] - 1),
+                             jnp.iinfo(word).bits)
+    slot = g * bits
+    spaced = sum(((1 << bits) - 1) << (slot * t) for t in range(slots))
+    parts = (packed[..., None] >> (bits * jnp.arange(g)).astype(word)) & jnp.asarray(spaced, word)
+    sums = jnp.sum(parts, axis=1, dtype=word)  # (K_ego, g): slot t of part r counts cell r + g t
+    values = (sums[..., None] >> (slot * jnp.arange(slots)).astype(word)) & jnp.asarray(
+        (1 << need) - 1, word)  # (K_ego, g, slots)
+    return jnp.swapaxes(values, 1, 2).reshape(values.shape[0], g * slots)[:, :num_cells].astype(jnp.int32)
+
+
+def _spread(num_cells: int, bits: int, max_total: int, word_bits: int) -> tuple[int, int, int]:
+    """How to sum ``num_cells`` fields of ``bits`` bits over samples without carry: the fewest
+    parts ``g`` whose slots (``g * bits`` apart; the last one up to the word's top) hold
+    ``max_total``. Returns ``(g, slots per part, bits of a total)``."""
+    need = max(1, max_total.bit_length())
+    for g in range(min(num_cells, -(-need // bits)), num_cells + 1):
+        slots = -(-num_cells // g)
+        if (slots == 1 or g * bits >= need) and (slots - 1) * g * bits + need <= word_bits:
+            return g, slots, need
+    raise ValueError(f"a count of {max_total} does not fit a {word_bits}-bit word")
 
 
 def _onehot_counts(offset: Array, valid: Array, grid_size: int, window_px: float) -> Array:

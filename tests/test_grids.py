@@ -345,6 +345,24 @@ def test_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
     np.testing.assert_allclose(mean, counts / num_samples, rtol=3e-16, atol=0)
 
 
+@pytest.mark.parametrize(("cells", "bits", "total", "word_bits", "want"), [
+    (16, 4, 1500, 64, (4, 4, 11)),  # the benchmark crowd: K = 16, S = 100
+    (16, 4, 15, 64, (1, 16, 4)),  # one sample: the fields themselves
+    (1, 4, 135, 64, (1, 1, 8)),  # one cell: one slot up to the word's top
+    (16, 2, 150, 32, (4, 4, 8)),  # 32-bit words, K = 4, S = 50: the last slot ends at bit 32
+])
+def test_spread_leaves_room_for_every_total(cells, bits, total, word_bits, want):
+    g, slots, need = grids._spread(cells, bits, total, word_bits)
+    assert (g, slots, need) == want
+    assert g * slots >= cells and (slots == 1 or g * bits >= need)
+    assert (slots - 1) * g * bits + need <= word_bits
+
+
+def test_spread_refuses_a_total_no_word_holds():
+    with pytest.raises(ValueError, match="does not fit"):
+        grids._spread(16, 4, 2**40, 32)
+
+
 def test_the_packed_counter_takes_the_shapes_a_word_holds():
     assert grids._fields_fit_a_word(16, 4) and not grids._fields_fit_a_word(17, 4)
     assert grids._fields_fit_a_word(65, 3) and not grids._fields_fit_a_word(16, 5)
