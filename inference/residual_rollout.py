@@ -303,18 +303,20 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     sd_u, sd_d, sd_r = jnp.sqrt(params.q_u), jnp.sqrt(params.q_d), jnp.sqrt(params.r)
     h0, n0 = jnp.asarray(mfeats.h0), jnp.asarray(mfeats.n0)
     origin = jnp.asarray(feats.current)
-    not_self = ~jnp.eye(n, dtype=bool)
 
     def to_image(a):  # (S, N, 2) t-frame -> image
         return a[..., :1] * h0 + a[..., 1:] * n0
 
-    neighbours = feats.agent_mask[None, :] & not_self  # (N, N): whom agent i counts
+    # agent i's others without i itself (N, N - 1): a count then fits bit_length(N - 1) bits, so
+    # the 15 others of 16 padded agents are counted in packed words (grids.neighbour_counts)
+    others_of = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32).reshape(n, n - 1)
+    neighbours = feats.agent_mask[others_of]  # (N, N - 1): whom agent i counts
 
     def correction(pos, vel, gp):  # (S, N, 2) image -> (S, N, 2) t-frame, whole arrays
         # (a vmap over samples and agents of the one-agent functions is 40x slower on XLA CPU:
         # 280 vs 7 ms per rollout of N = 10 padded to 16, S = 100, H = 20)
         h, nn = heading(vel, opts.heading_frame)
-        others = jnp.broadcast_to(pos[:, None], pos.shape[:2] + pos.shape[1:])  # (S, N, N, 2)
+        others = pos[:, others_of]  # (S, N, N - 1, 2)
         grid = heading_grid(pos, h, nn, others, neighbours, grid_size, window_px)
         x = assemble_input(grid, pos, vel, gp, h, nn, opts)  # (S, N, D)
         mu = dtc_predict(pred, x.reshape(-1, x.shape[-1]))[0].reshape(pos.shape)  # jit drops the variance

@@ -150,12 +150,7 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     """
     word, bits = _word(), _field_bits(offset.shape[0])
     num_cells = grid_size * grid_size
-    ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
-    a, b = ab[..., 0], ab[..., 1]
-    inside = valid & (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
-    cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)
-    ones = jnp.where(inside, jnp.ones((), word) << (bits * cell), jnp.zeros((), word))
-    packed = jnp.sum(ones, axis=0, dtype=word)  # (K_ego, S): neighbours summed per field
+    packed = _packed_words(offset, valid, grid_size, window_px, bits, axis=0)  # (K_ego, S)
     # the samples are summed in the words too, after spreading the fields apart: part r holds
     # fields r, r + g, r + 2g, ... in slots of g * b bits, wide enough for S (K - 1)
     g, slots, need = _spread(num_cells, bits, packed.shape[1] * (offset.shape[0] - 1),
@@ -167,6 +162,44 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     values = (sums[..., None] >> (slot * jnp.arange(slots)).astype(word)) & jnp.asarray(
         (1 << need) - 1, word)  # (K_ego, g, slots)
     return jnp.swapaxes(values, 1, 2).reshape(values.shape[0], g * slots)[:, :num_cells].astype(jnp.int32)
+
+
+def _packed_words(offset: Array, valid: Array, grid_size: int, window_px: float, bits: int,
+                  axis: int) -> Array:
+    """Neighbours along ``axis`` summed in packed words: each valid one inside the window adds
+    ``1 << (bits * cell)``; ``offset (..., 2)`` pixels, ``valid (...)``. The caller picks ``bits``
+    so that no count can carry into the next field."""
+    word = _word()
+    ab = jnp.floor((offset + window_px / 2.0) / (window_px / grid_size))
+    a, b = ab[..., 0], ab[..., 1]
+    inside = valid & (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
+    cell = jnp.where(inside, a + grid_size * b, 0.0).astype(word)
+    ones = jnp.where(inside, jnp.ones((), word) << (bits * cell), jnp.zeros((), word))
+    return jnp.sum(ones, axis=axis, dtype=word)
+
+
+def neighbour_counts(offset: ArrayLike, valid: ArrayLike, grid_size: int, window_px: float) -> Array:
+    """Counts of neighbours per cell (eq. 2 for any batch of egos): offsets ``(..., K, 2)`` pixels
+    of K neighbours, ``valid (..., K)`` -> ``(..., M*M)`` in the offsets' dtype, index ``a + M b``,
+    half-open cells. A NaN or infinite offset matches no cell.
+
+    Where one word holds a field per cell for counts up to K (``M * M * bit_length(K) <= 64``:
+    K <= 15 at M = 4), the neighbours are summed in packed words (:func:`_packed_words`) and
+    unpacked; else one-hots are contracted over K (exact in floating point). The same integers (tested). For the
+    residual model's per-sample heading-frame grids, whose one-hot contraction took ~125 us per
+    step at S = 100, N = 16."""
+    offset, valid = jnp.asarray(offset), jnp.asarray(valid)
+    k, num_cells = offset.shape[-2], grid_size * grid_size
+    bits = max(1, k.bit_length())  # a field holds up to all K neighbours
+    if num_cells * bits > jnp.iinfo(_word()).bits:
+        oa, ob = offset_onehots(offset, valid, grid_size, window_px)  # (..., K, M)
+        grid = jnp.einsum("...jb,...ja->...ba", ob, oa)  # index a + M b
+        return grid.reshape(grid.shape[:-2] + (num_cells,))
+    word = _word()
+    packed = _packed_words(offset, valid, grid_size, window_px, bits, axis=-1)  # (...,)
+    shifts = (bits * jnp.arange(num_cells)).astype(word)
+    fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)
+    return fields.astype(offset.dtype)
 
 
 def _spread(num_cells: int, bits: int, max_total: int, word_bits: int) -> tuple[int, int, int]:

@@ -44,7 +44,7 @@ import numpyro.distributions as dist
 from jax import Array
 from jax.typing import ArrayLike
 
-from crowdgp.models.grids import offset_onehots
+from crowdgp.models.grids import neighbour_counts
 
 
 #: speed is divided by this (px/step) before it enters the kernel, so its lengthscale is ~1
@@ -168,13 +168,13 @@ def heading_grid(ego, h, n, others, valid, grid_size: int, window_px: float) -> 
     """
     h, n = jnp.asarray(h)[..., None, :], jnp.asarray(n)[..., None, :]
     offset = jnp.asarray(others) - jnp.asarray(ego)[..., None, :]
-    rel = jnp.stack([jnp.sum(offset * n, axis=-1), jnp.sum(offset * h, axis=-1)], axis=-1)
+    # the two-term dot products written out: as jnp.sum over the last axis XLA CPU made them
+    # reductions of their own (~230 us per rollout step at S = 100, N = 16); the same sums
+    along_n = offset[..., 0] * n[..., 0] + offset[..., 1] * n[..., 1]
+    along_h = offset[..., 0] * h[..., 0] + offset[..., 1] * h[..., 1]
+    rel = jnp.stack([along_n, along_h], axis=-1)
     ok = jnp.asarray(valid) & jnp.all(jnp.isfinite(offset), axis=-1)
-    # one-hot cells contracted over neighbours instead of a scatter-add: the same integer counts,
-    # several times faster on XLA CPU
-    oa, ob = offset_onehots(rel, ok, grid_size, window_px)  # (..., K, M)
-    grid = jnp.einsum("...jb,...ja->...ba", ob, oa)  # index a + M b
-    return grid.reshape(grid.shape[:-2] + (grid_size * grid_size,))
+    return neighbour_counts(rel, ok, grid_size, window_px)
 
 
 def agent_input(ego, u, others, valid, goal_px, opts: ResidualOptions, grid_size: int,

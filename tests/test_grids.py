@@ -363,6 +363,28 @@ def test_spread_refuses_a_total_no_word_holds():
         grids._spread(16, 4, 2**40, 32)
 
 
+@pytest.mark.parametrize(("k", "grid_size"), [(0, 4), (1, 4), (3, 3), (15, 4), (16, 4), (15, 1), (33, 3), (70, 2)])
+def test_neighbour_counts_equal_the_scatter_for_any_batch(k, grid_size):
+    """Packed words up to K = 15 at M = 4 (a field holds all K), one-hots from K = 16: both equal
+    occupancy_grid row by row, with neighbours on cell edges, at NaN and all in one cell."""
+    rng = np.random.default_rng(k + 100 * grid_size)
+    offset = rng.integers(-int(W * 4), int(W * 4), size=(7, 5, k, 2)) / 8.0
+    offset[:, :, : k // 4] = rng.integers(-grid_size, grid_size, size=(7, 5, k // 4, 2)) * (W / grid_size)
+    offset[0, 0] = 3.0  # every neighbour of one ego in one cell
+    if k > 2:
+        offset[1, :, 2] = np.nan
+    valid = rng.random((7, 5, k)) < 0.8
+    valid[0, 0] = True
+    got = np.asarray(jax.jit(grids.neighbour_counts, static_argnums=(2, 3))(offset, valid, grid_size, W))
+    assert got.shape == (7, 5, grid_size**2) and got.dtype == np.float64
+    want = np.zeros(got.shape)
+    for e in np.ndindex(*got.shape[:2]):
+        if k:
+            want[e] = np.asarray(occupancy_grid(np.zeros(2), offset[e], valid[e], grid_size, W))
+    np.testing.assert_array_equal(got, want)
+    assert k == 0 or got[0, 0].max() == k
+
+
 def test_the_packed_counter_takes_the_shapes_a_word_holds():
     assert grids._fields_fit_a_word(16, 4) and not grids._fields_fit_a_word(17, 4)
     assert grids._fields_fit_a_word(65, 3) and not grids._fields_fit_a_word(16, 5)
