@@ -309,7 +309,8 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
 
     # agent i's others without i itself (N, N - 1): a count then fits bit_length(N - 1) bits, so
     # the 15 others of 16 padded agents are counted in packed words (grids.neighbour_counts)
-    others_of = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32).reshape(n, n - 1)
+    others_of = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32)
+    others_of = others_of.reshape(n, n - 1)
     neighbours = feats.agent_mask[others_of]  # (N, N - 1): whom agent i counts
 
     def correction(pos, vel, gp):  # (S, N, 2) image -> (S, N, 2) t-frame, whole arrays

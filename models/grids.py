@@ -161,7 +161,8 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     sums = jnp.sum(parts, axis=1, dtype=word)  # (K_ego, g): slot t of part r counts cell r + g t
     values = (sums[..., None] >> (slot * jnp.arange(slots)).astype(word)) & jnp.asarray(
         (1 << need) - 1, word)  # (K_ego, g, slots)
-    return jnp.swapaxes(values, 1, 2).reshape(values.shape[0], g * slots)[:, :num_cells].astype(jnp.int32)
+    by_cell = jnp.swapaxes(values, 1, 2).reshape(values.shape[0], g * slots)  # cell r + g t
+    return by_cell[:, :num_cells].astype(jnp.int32)
 
 
 def _packed_words(offset: Array, valid: Array, grid_size: int, window_px: float, bits: int,
@@ -185,9 +186,10 @@ def neighbour_counts(offset: ArrayLike, valid: ArrayLike, grid_size: int, window
 
     Where one word holds a field per cell for counts up to K (``M * M * bit_length(K) <= 64``:
     K <= 15 at M = 4), the neighbours are summed in packed words (:func:`_packed_words`) and
-    unpacked; else one-hots are contracted over K (exact in floating point). The same integers (tested). For the
-    residual model's per-sample heading-frame grids, whose one-hot contraction took ~125 us per
-    step at S = 100, N = 16."""
+    unpacked; else one-hots are contracted over K (exact in floating point): the same integers
+    (tested). Used by the residual model's per-sample heading-frame grids; with these words (and
+    its rotations written out) a ``crowdgp`` prediction took 20.6-21.6 instead of 27.0-28.8 ms
+    (50 ETH crowds, S = 100, H = 20, side by side)."""
     offset, valid = jnp.asarray(offset), jnp.asarray(valid)
     k, num_cells = offset.shape[-2], grid_size * grid_size
     bits = max(1, k.bit_length())  # a field holds up to all K neighbours

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from crowdgp.models import grids
 from crowdgp.models.features import (
     all_grids,
     heading_goal,
@@ -23,7 +24,6 @@ from crowdgp.models.features import (
     training_pairs,
     true_goals,
 )
-from crowdgp.models import grids
 from crowdgp.models.grids import (
     cell_of,
     frame_grids,
@@ -335,7 +335,9 @@ def test_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
     counts = np.stack([frame_grids_numpy(p, present, grid_size, W) for p in pos]).sum(axis=0)
     assert counts.max() >= num_samples * (min(k, max(2, k // 2)) - 1)  # the half at one point
     offset, valid = pair_offsets(pos, present)
-    counters = [grids._onehot_counts] + [grids._packed_counts] * grids._fields_fit_a_word(k, grid_size)
+    counters = [grids._onehot_counts]
+    if grids._fields_fit_a_word(k, grid_size):
+        counters.append(grids._packed_counts)
     for counter in counters:
         got = jax.jit(counter, static_argnums=(2, 3))(offset, valid, grid_size, W)
         assert got.dtype == jnp.int32
@@ -363,7 +365,8 @@ def test_spread_refuses_a_total_no_word_holds():
         grids._spread(16, 4, 2**40, 32)
 
 
-@pytest.mark.parametrize(("k", "grid_size"), [(0, 4), (1, 4), (3, 3), (15, 4), (16, 4), (15, 1), (33, 3), (70, 2)])
+@pytest.mark.parametrize(("k", "grid_size"),
+                         [(0, 4), (1, 4), (3, 3), (15, 4), (16, 4), (15, 1), (33, 3), (70, 2)])
 def test_neighbour_counts_equal_the_scatter_for_any_batch(k, grid_size):
     """Packed words up to K = 15 at M = 4 (a field holds all K), one-hots from K = 16: both equal
     occupancy_grid row by row, with neighbours on cell edges, at NaN and all in one cell."""
