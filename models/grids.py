@@ -113,7 +113,7 @@ def mean_frame_grids(
     valid = present[:, None, :] & present[None, :, :] & ~jnp.eye(k, dtype=bool)[:, :, None]
     # no finiteness mask: a NaN or infinite offset fails every cell comparison, so it matches no
     # cell (tested)
-    count = _packed_counts if _fields_fit_a_word(k, grid_size) else _onehot_counts
+    count = _packed_counts if _fields_fit_a_word(k - 1, grid_size) else _onehot_counts
     counts = count(offset, valid, grid_size, window_px)  # (K_ego, M*M) int32, exact to 2^31 pairs
     return counts.astype(positions.dtype) / num_samples
 
@@ -123,13 +123,14 @@ def _word():
     return jax.dtypes.canonicalize_dtype(jnp.uint64)
 
 
-def _field_bits(k: int) -> int:
-    """Bits of a field that holds one sample's count of a cell: at most ``K - 1`` neighbours."""
-    return max(1, (k - 1).bit_length())
+def _field_bits(max_count: int) -> int:
+    """Bits of a field that holds a cell's count, up to ``max_count``."""
+    return max(1, max_count.bit_length())
 
 
-def _fields_fit_a_word(k: int, grid_size: int) -> bool:
-    return grid_size * grid_size * _field_bits(k) <= jnp.iinfo(_word()).bits
+def _fields_fit_a_word(max_count: int, grid_size: int) -> bool:
+    """Whether one word holds a field per cell for counts up to ``max_count``."""
+    return grid_size * grid_size * _field_bits(max_count) <= jnp.iinfo(_word()).bits
 
 
 def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float) -> Array:
@@ -148,7 +149,7 @@ def _packed_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     M = 4) were slower than the one-hots (585 vs 552 us at K = 32, 14.2 vs 8.4 ms at K = 128),
     so those shapes take :func:`_onehot_counts`.
     """
-    word, bits = _word(), _field_bits(offset.shape[0])
+    word, bits = _word(), _field_bits(offset.shape[0] - 1)  # one sample: <= K - 1 neighbours
     num_cells = grid_size * grid_size
     packed = _packed_words(offset, valid, grid_size, window_px, bits, axis=0)  # (K_ego, S)
     # the samples are summed in the words too, after spreading the fields apart: part r holds
@@ -192,12 +193,11 @@ def neighbour_counts(offset: ArrayLike, valid: ArrayLike, grid_size: int, window
     (50 ETH crowds, S = 100, H = 20, side by side)."""
     offset, valid = jnp.asarray(offset), jnp.asarray(valid)
     k, num_cells = offset.shape[-2], grid_size * grid_size
-    bits = max(1, k.bit_length())  # a field holds up to all K neighbours
-    if num_cells * bits > jnp.iinfo(_word()).bits:
+    if not _fields_fit_a_word(k, grid_size):  # a field holds up to all K neighbours
         oa, ob = offset_onehots(offset, valid, grid_size, window_px)  # (..., K, M)
         grid = jnp.einsum("...jb,...ja->...ba", ob, oa)  # index a + M b
         return grid.reshape(grid.shape[:-2] + (num_cells,))
-    word = _word()
+    word, bits = _word(), _field_bits(k)
     packed = _packed_words(offset, valid, grid_size, window_px, bits, axis=-1)  # (...,)
     shifts = (bits * jnp.arange(num_cells)).astype(word)
     fields = (packed[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)

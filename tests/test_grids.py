@@ -336,7 +336,7 @@ def test_mean_grid_counts_every_crowd_size_exactly(k, grid_size, num_samples):
     assert counts.max() >= num_samples * (min(k, max(2, k // 2)) - 1)  # the half at one point
     offset, valid = pair_offsets(pos, present)
     counters = [grids._onehot_counts]
-    if grids._fields_fit_a_word(k, grid_size):
+    if grids._fields_fit_a_word(k - 1, grid_size):  # a sample's count: <= K - 1 neighbours
         counters.append(grids._packed_counts)
     for counter in counters:
         got = jax.jit(counter, static_argnums=(2, 3))(offset, valid, grid_size, W)
@@ -389,10 +389,11 @@ def test_neighbour_counts_equal_the_scatter_for_any_batch(k, grid_size):
 
 
 def test_the_packed_counter_takes_the_shapes_a_word_holds():
-    assert grids._fields_fit_a_word(16, 4) and not grids._fields_fit_a_word(17, 4)
-    assert grids._fields_fit_a_word(65, 3) and not grids._fields_fit_a_word(16, 5)
+    """Counts up to 15 (16 agents) in 16 cells fill a 64-bit word; 16 (17 agents) do not."""
+    assert grids._fields_fit_a_word(15, 4) and not grids._fields_fit_a_word(16, 4)
+    assert grids._fields_fit_a_word(64, 3) and not grids._fields_fit_a_word(15, 5)
     with jax.enable_x64(False):
-        assert grids._fields_fit_a_word(4, 4) and not grids._fields_fit_a_word(5, 4)
+        assert grids._fields_fit_a_word(3, 4) and not grids._fields_fit_a_word(4, 4)
 
 
 @pytest.mark.parametrize("k", [3, 4, 5, 16])
