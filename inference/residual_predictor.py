@@ -21,10 +21,12 @@ from crowdgp.inference.residual_rollout import (
     motion_features,
     residual_features,
     simulate_motion,
+    simulate_motion_draws,
     simulate_residual,
 )
 from crowdgp.models.features import Split
 from crowdgp.models.residual_model import ResidualOptions
+from crowdgp.models.residual_motion import MotionParams
 from crowdgp.scene import Scene
 
 #: stride of the motion prior's training windows (every 2nd step: overlapping windows carry
@@ -33,19 +35,26 @@ MOTION_WINDOW_STRIDE = 2
 
 
 class ResidualPredictor:
-    """crowdgp (MAP) with joint Monte Carlo rollouts.
+    """crowdgp with joint Monte Carlo rollouts (MAP, or full Bayes with ``motion_draws``).
 
     Args:
         fit: the residual GP (``None`` allowed when ``opts.motion`` and ``opts.gp_gain == 0``).
         config: grid size, window, samples. motion: the motion prior (needed when
         ``opts.motion``). opts: model options (default: ``fit.opts``). name: the method's name.
+        motion_draws: posterior draws of the motion prior (leading axis ``(K,)``,
+            :func:`crowdgp.inference.residual_motion_nuts.posterior_draws`); the rollout then
+            gives each block of samples its own draw (:func:`simulate_motion_draws`), ``motion``
+            stays the MAP the adjustment was computed at.
     """
 
     horizon_independent = True  # the first H steps of a rollout do not depend on H
 
     def __init__(self, fit: ResidualFit | None, config: Config, *, motion: MotionFit | None = None,
-                 opts: ResidualOptions | None = None, name: str = "crowdgp"):
+                 opts: ResidualOptions | None = None, name: str = "crowdgp",
+                 motion_draws: MotionParams | None = None):
         self.opts = opts if opts is not None else fit.opts
+        if motion_draws is not None and not self.opts.motion:
+            raise ValueError("ResidualPredictor: motion_draws need opts.motion")
         if self.opts.motion and motion is None:
             raise ValueError("ResidualPredictor: opts.motion needs a motion fit")
         if fit is None and (not self.opts.motion or self.opts.gp_gain > 0):
@@ -54,6 +63,7 @@ class ResidualPredictor:
         self.motion = motion
         self.config = config
         self.name = name
+        self.motion_draws = motion_draws
 
     def rollout(self, crowd: Crowd, horizon: int, key):
         feats = residual_features(crowd, self.opts)
@@ -62,7 +72,10 @@ class ResidualPredictor:
         if self.opts.motion:
             mfeats = motion_features(crowd, self.opts, feats.current.shape[0])
             gp = self.fit.predictor if (self.fit is not None and self.opts.gp_gain > 0) else None
-            out = simulate_motion(self.motion.params, gp, feats, mfeats, key, **kw)
+            if self.motion_draws is None:
+                out = simulate_motion(self.motion.params, gp, feats, mfeats, key, **kw)
+            else:
+                out = simulate_motion_draws(self.motion_draws, gp, feats, mfeats, key, **kw)
         else:
             out = simulate_residual(self.fit.predictor, feats, key, **kw)
         return feats, out
@@ -77,10 +90,7 @@ class ResidualPredictor:
 def fit_motion_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
                   frame_stop: int | None = None) -> MotionFit:
     """The motion prior's windows of ``ped_ids`` (horizon ``config.max_horizon``) and its MAP."""
-    w = motion_windows(scene, ped_ids, history_steps=opts.history_steps,
-                       velocity_window=opts.velocity_window, horizon=config.max_horizon,
-                       stride=MOTION_WINDOW_STRIDE, frame_stop=frame_stop,
-                       heading_frame=opts.heading_frame)
+    w = motion_windows_on(scene, ped_ids, opts, config, frame_stop)
     return fit_motion(w, use_speed=opts.motion_speed, use_pool=opts.motion_pool,
                       use_speed_noise=opts.motion_speed_noise)
 
@@ -96,3 +106,88 @@ def build(scene: Scene, split: Split, config: Config, *, opts: ResidualOptions |
     if motion is None and opts.motion:
         motion = fit_motion_on(scene, split.train_ids, opts, config, split.test_start_frame)
     return ResidualPredictor(fit, config, motion=motion, opts=opts)
+
+
+def motion_windows_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+                      frame_stop: int | None = None):
+    """The motion prior's training windows of ``ped_ids`` (what :func:`fit_motion_on` fits)."""
+    return motion_windows(scene, ped_ids, history_steps=opts.history_steps,
+                          velocity_window=opts.velocity_window, horizon=config.max_horizon,
+                          stride=MOTION_WINDOW_STRIDE, frame_stop=frame_stop,
+                          heading_frame=opts.heading_frame)
+
+
+def motion_flags(opts: ResidualOptions):
+    """The motion model's site flags of ``opts``."""
+    from crowdgp.inference.residual_motion_nuts import MotionFlags
+
+    return MotionFlags(opts.motion_speed, opts.motion_pool, opts.motion_speed_noise)
+
+
+#: the composite-likelihood adjustment of ``crowdgp_nuts`` (:mod:`~crowdgp.inference.residual_motion_nuts`)
+MOTION_ADJUSTMENT = "magnitude"
+
+
+def fit_motion_nuts_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+                       frame_stop: int | None = None, *, motion: MotionFit | None = None,
+                       adjustment: str = MOTION_ADJUSTMENT, progress: bool = False):
+    """NUTS of the motion prior on ``ped_ids``' windows (:mod:`~crowdgp.inference.residual_motion_nuts`),
+    from their MAP ``motion`` (fitted here when ``None``); sampler settings from the config's
+    ``nuts_chains``, ``nuts_warmup``, ``nuts_draws``, ``nuts_target_accept``, ``nuts_max_tree_depth``,
+    ``nuts_seed``.
+
+    Returns ``(motion, posterior)``: the MAP and the :class:`MotionPosterior`.
+    """
+    import jax
+
+    from crowdgp.inference.residual_motion_nuts import fit_motion_nuts
+
+    w = motion_windows_on(scene, ped_ids, opts, config, frame_stop)
+    flags = motion_flags(opts)
+    if motion is None:
+        motion = fit_motion(w, *flags)
+    post = fit_motion_nuts(w, motion, key=jax.random.key(config.nuts_seed), flags=flags,
+                           num_chains=config.nuts_chains, num_warmup=config.nuts_warmup,
+                           num_samples=config.nuts_draws, target_accept=config.nuts_target_accept,
+                           max_tree_depth=config.nuts_max_tree_depth, adjustment=adjustment,
+                           progress=progress)
+    return motion, post
+
+
+@register("crowdgp_nuts")
+def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOptions | None = None,
+               fit: ResidualFit | None = None, motion: MotionFit | None = None,
+               motion_posterior=None) -> ResidualPredictor:
+    """crowdgp with the motion prior's NUTS posterior (GP correction at its MAP).
+
+    Args:
+        motion_posterior: a :class:`~crowdgp.inference.residual_motion_nuts.MotionPosterior`, its
+            ``DataTree`` or a file of :func:`~crowdgp.inference.residual_motion_nuts.save_motion_posterior`;
+            ``None`` samples one now with the config's ``nuts_*`` settings (minutes).
+        The posterior predictive uses ``K = config.nuts_predict_draws`` draws (0: one per Monte Carlo
+        sample, at most the number of draws).
+    """
+    from crowdgp.inference.residual_motion_nuts import (
+        MotionPosterior,
+        load_motion_posterior,
+        posterior_draws,
+    )
+
+    base = build(scene, split, config, opts=opts, fit=fit, motion=motion)
+    if motion_posterior is None:
+        _, motion_posterior = fit_motion_nuts_on(scene, split.train_ids, base.opts, config,
+                                                 split.test_start_frame, motion=base.motion)
+    tree = motion_posterior.tree if isinstance(motion_posterior, MotionPosterior) else motion_posterior
+    if not hasattr(tree, "children"):
+        tree = load_motion_posterior(tree)
+        if tree.attrs.get("data_sha256") != scene.data_hash:
+            from crowdgp.errors import ModelFileError
+
+            raise ModelFileError(f"{motion_posterior}: sampled on data "
+                                 f"{str(tree.attrs.get('data_sha256'))[:12]}, this scene is "
+                                 f"{scene.data_hash[:12]}")
+    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
+    k = config.nuts_predict_draws or min(config.num_samples, total)
+    draws = posterior_draws(tree, min(k, total))
+    return ResidualPredictor(base.fit, config, motion=base.motion, opts=base.opts,
+                             name="crowdgp_nuts", motion_draws=draws)

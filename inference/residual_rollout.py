@@ -340,3 +340,31 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     eps = jnp.moveaxis(eps, 0, 2)  # (H, 3, S, N, 2)
     _, path = jax.lax.scan(step, state0, eps)
     return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)
+
+
+@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
+def simulate_motion_draws(draws: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
+                          mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
+                          opts: ResidualOptions, grid_size: int = 4,
+                          window_px: float = 80.0) -> ResidualRollout:
+    """Full-Bayes rollout: :func:`simulate_motion` under each of ``K`` posterior draws.
+
+    ``draws`` has a leading axis ``(K,)`` on every field (``(K, 2)`` per-axis parameters,
+    :func:`crowdgp.inference.residual_motion_nuts.posterior_draws`). The ``S = num_samples``
+    samples are split into ``K`` blocks of ``ceil(S / K)`` (the last block cut): block ``k`` is
+    :func:`simulate_motion` with draw ``k`` and key ``fold_in(key, k)``, so each sample's whole
+    path (filtered state, dynamics, noise) uses one draw — the posterior predictive, parameter
+    uncertainty included. With ``K = S`` every sample has its own draw (and no antithetic
+    partner). The goal posterior does not depend on the motion prior and is the same for all.
+    """
+    k = draws.phi.shape[0]
+    per = -(-num_samples // k)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(k))
+    out = jax.vmap(lambda d, kk: simulate_motion(d, pred, feats, mfeats, kk, horizon=horizon,
+                                                  num_samples=per, opts=opts, grid_size=grid_size,
+                                                  window_px=window_px))(draws, keys)
+
+    def flat(a):  # (K, per, ...) -> (S, ...)
+        return a.reshape((k * per,) + a.shape[2:])[:num_samples]
+
+    return ResidualRollout(flat(out.samples), flat(out.goals), out.goal_posterior[0])

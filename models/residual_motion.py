@@ -97,6 +97,32 @@ def initial_state(phi: ArrayLike, q_d: ArrayLike) -> tuple[Array, Array]:
     return jnp.zeros(3), jnp.diag(jnp.stack([DIFFUSE, DIFFUSE, jnp.minimum(var_d, DIFFUSE)]))
 
 
+def _predict_entries(m, c, phi, q_d, q_u):
+    """One step of the dynamics on the state's mean ``m = (p, u, d)`` and the six entries ``c =
+    (pp, pu, pd, uu, ud, dd)`` of its covariance: ``F m``, ``F P F^T + Q`` written out (``F =
+    [[1, 1, phi], [0, 1, 0], [0, 0, phi]]``), so that under ``vmap`` a step is a few fused
+    elementwise operations rather than batched 3 x 3 products."""
+    p, u, d = m
+    pp, pu, pd, uu, ud, dd = c
+    m = (p + u + phi * d, u, phi * d)
+    c = (pp + uu + phi * phi * dd + 2.0 * pu + 2.0 * phi * (pd + ud) + q_u + q_d,
+         pu + uu + phi * ud + q_u,
+         phi * (pd + ud + phi * dd) + q_d,
+         uu + q_u,
+         phi * ud,
+         phi * phi * dd + q_d)
+    return m, c
+
+
+def _entries(cov: Array) -> tuple:
+    return cov[0, 0], cov[0, 1], cov[0, 2], cov[1, 1], cov[1, 2], cov[2, 2]
+
+
+def _matrix(c) -> Array:
+    pp, pu, pd, uu, ud, dd = c
+    return jnp.stack([jnp.stack([pp, pu, pd]), jnp.stack([pu, uu, ud]), jnp.stack([pd, ud, dd])])
+
+
 def kalman_filter(y: ArrayLike, mask: ArrayLike, phi, q_d, q_u, r) -> tuple[Array, Array, Array]:
     """Filter one axis of one history.
 
@@ -109,26 +135,34 @@ def kalman_filter(y: ArrayLike, mask: ArrayLike, phi, q_d, q_u, r) -> tuple[Arra
         step; the sum of squared standardised innovations ``innov^2 / s`` of the observations
         after the first two observed ones (the first two only fix the diffuse position and
         velocity) and their number (:func:`pooled_scale` reads them).
+
+    The recursion is written on the mean's three and the covariance's six entries
+    (:func:`_predict_entries`; update ``P <- P - P_{.p} P_{p.} / s``), tested against dense
+    conditioning of the joint Gaussian.
     """
     y, mask = jnp.asarray(y), jnp.asarray(mask)
-    f, qq = transition(phi, q_d, q_u)
     early = mask & (jnp.cumsum(mask) <= 2)
+    mean0, cov0 = initial_state(phi, q_d)
 
     def body(carry, inp):
-        mean, cov = carry  # predicted state of this step
+        m, c = carry  # predicted state of this step
         yi, ok, is_early = inp
-        s = cov[0, 0] + r
-        gain = cov[:, 0] / s
-        innov = yi - mean[0]
-        mean_f = jnp.where(ok, mean + gain * innov, mean)
-        cov_f = jnp.where(ok, cov - jnp.outer(gain, cov[0]), cov)
-        cov_f = 0.5 * (cov_f + cov_f.T)
+        pp, pu, pd, uu, ud, dd = c
+        s = pp + r
+        innov = yi - m[0]
+        k = (pp / s, pu / s, pd / s)
+        m_f = tuple(jnp.where(ok, mi + ki * innov, mi) for mi, ki in zip(m, k))
+        c_f = (pp - pp * k[0], pu - pp * k[1], pd - pp * k[2], uu - pu * k[1], ud - pu * k[2],
+               dd - pd * k[2])
+        c_f = tuple(jnp.where(ok, a, b) for a, b in zip(c_f, c))
         used = ok & ~is_early
         chi2 = jnp.where(used, innov**2 / s, 0.0)
-        return (f @ mean_f, f @ cov_f @ f.T + qq), (mean_f, cov_f, chi2, used)
+        return _predict_entries(m_f, c_f, phi, q_d, q_u), (m_f, c_f, chi2, used)
 
-    _, (means, covs, chi2, used) = jax.lax.scan(body, initial_state(phi, q_d), (y, mask, early))
-    return means[-1], covs[-1], jnp.sum(chi2), jnp.sum(used)
+    carry0 = (tuple(mean0), _entries(cov0))
+    _, (m, c, chi2, used) = jax.lax.scan(body, carry0, (y, mask, early))
+    mean = jnp.stack([a[-1] for a in m])
+    return mean, _matrix(tuple(a[-1] for a in c)), jnp.sum(chi2), jnp.sum(used)
 
 
 def pooled_scale(chi2: ArrayLike, count: ArrayLike, pool: ArrayLike) -> Array:
@@ -146,14 +180,14 @@ def pooled_scale(chi2: ArrayLike, count: ArrayLike, pool: ArrayLike) -> Array:
 def predictive_moments(mean: ArrayLike, cov: ArrayLike, phi, q_d, q_u, r,
                        horizon: int) -> tuple[Array, Array]:
     """Mean and variance ``(H,)``, ``(H,)`` of ``y_{t+1..t+H}`` from the state at ``t`` (one axis)."""
-    f, qq = transition(phi, q_d, q_u)
+    mean, cov = jnp.asarray(mean), jnp.asarray(cov)
 
     def body(carry, _):
-        mu, p = carry
-        mu, p = f @ mu, f @ p @ f.T + qq
-        return (mu, p), (mu[0], p[0, 0] + r)
+        m, c = _predict_entries(*carry, phi, q_d, q_u)
+        return (m, c), (m[0], c[0] + r)
 
-    _, (mu, var) = jax.lax.scan(body, (jnp.asarray(mean), jnp.asarray(cov)), None, length=horizon)
+    carry0 = ((mean[0], mean[1], mean[2]), _entries(cov))
+    _, (mu, var) = jax.lax.scan(body, carry0, None, length=horizon)
     return mu, var
 
 
@@ -191,9 +225,21 @@ def window_moments(params: MotionParams, hist: Array, hist_mask: Array, speed: A
     return mu.T, var.T
 
 
+def window_log_likelihood(params: MotionParams, hist: Array, hist_mask: Array, speed: ArrayLike,
+                          future: Array, future_mask: Array) -> Array:
+    """One window's composite log-likelihood (scalar, nats): ``sum_k sum_a log N(y_ka | mu_ka,
+    var_ka)`` over its observed future steps ``k`` (``future (H, 2)``, ``future_mask (H,)``) —
+    the window's share of :func:`motion_model`'s observed site ``y``."""
+    future, future_mask = jnp.asarray(future), jnp.asarray(future_mask)
+    mu, var = window_moments(params, hist, hist_mask, speed, future_mask.shape[0])
+    logp = jax.scipy.stats.norm.logpdf(future, mu, jnp.sqrt(var))
+    return jnp.sum(jnp.where(future_mask[:, None], logp, 0.0))
+
+
 def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future: ArrayLike | None,
                  future_mask: ArrayLike, *, use_speed: bool = True, use_pool: bool = True,
-                 use_speed_noise: bool = False) -> None:
+                 use_speed_noise: bool = False, likelihood_scale: float = 1.0,
+                 likelihood_at=None) -> None:
     """NumPyro model of the motion prior (module docstring).
 
     Args:
@@ -204,6 +250,13 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
         use_speed: sample ``kappa`` (else ``kappa = 0``). use_pool: sample ``pool`` (else
             ``NO_POOL``: every agent has the population's variances). use_speed_noise: sample
             ``kappa_r`` (else 0).
+        likelihood_scale: ``w``, the power of the composite likelihood (``numpyro.handlers.scale``
+            on ``y``): 1 for the MAP; the magnitude adjustment ``w = p / tr(H^-1 J)`` for the
+            posterior that NUTS samples (:mod:`crowdgp.inference.residual_motion_nuts`).
+        likelihood_at: ``None``, or a map ``MotionParams -> MotionParams`` of the parameters at
+            which the likelihood is evaluated (the curvature adjustment's affine map around the
+            MAP, :func:`crowdgp.inference.residual_motion_nuts.curvature_map`); the prior stays
+            on the sampled parameters.
 
     Sites (batch ``(2,)``): ``phi``, ``sigma_d`` (sqrt q_d), ``sigma_u`` (sqrt q_u), ``sigma_r``
     (sqrt r), ``kappa`` (with ``use_speed``), ``kappa_r`` (with ``use_speed_noise``); scalar ``pool`` (with ``use_pool``); observed ``y`` ``(W, H, 2)`` (masked where
@@ -223,11 +276,17 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
     pool = (numpyro.sample("pool", dist.LogNormal(jnp.log(POOL_PRIOR[0]), POOL_PRIOR[1]))
             if use_pool else jnp.asarray(NO_POOL))
     params = MotionParams(phi, sd**2, su**2, sr**2, kappa, pool, kappa_r)
+    if likelihood_at is not None:
+        params = likelihood_at(params)
     mu, var = jax.vmap(lambda h, hm, sp: window_moments(params, h, hm, sp, horizon))(
         hist, hist_mask, jnp.asarray(speed))
     obs_mask = jnp.broadcast_to(future_mask[..., None], mu.shape)
-    numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask),
-                   obs=None if future is None else jnp.asarray(future))
+    obs = None if future is None else jnp.asarray(future)
+    if likelihood_scale == 1.0:
+        numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask), obs=obs)
+    else:
+        with numpyro.handlers.scale(scale=likelihood_scale):
+            numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask), obs=obs)
 
 
 def params_from_sites(sites: dict) -> MotionParams:
