@@ -137,6 +137,15 @@ MOTION_FIELDS = ("velocity_window", "heading_frame", "history_steps", "motion_sp
                  "motion_speed_noise")
 
 
+class FullBayes(NamedTuple):
+    """A fold variant whose motion prior is the NUTS posterior of its fold's windows
+    (:func:`crowdgp.inference.residual_predictor.fit_motion_nuts_on`, the config's ``nuts_*``
+    settings) instead of their MAP; the GP correction stays at its MAP."""
+
+    opts: ResidualOptions
+    adjustment: str = "magnitude"
+
+
 class Fold(NamedTuple):
     """One selection fold: ``heldout_ids``, ``fit_ids``, prediction frame indices ``frames``."""
 
@@ -279,12 +288,18 @@ def summarise(scores: FoldScores, config: Config, name: str) -> list[dict]:
     return rows
 
 
-def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptions | int], *,
+def run_ablation(scene: Scene, config: Config,
+                 variants: dict[str, ResidualOptions | FullBayes | int], *,
                  num_folds: int = 2, stride: int = 1, log=print) -> list[dict]:
-    """Every variant on every fold; an ``int`` variant is :class:`SmoothedCV` of that window.
+    """Every variant on every fold; an ``int`` variant is :class:`SmoothedCV` of that window, a
+    :class:`FullBayes` one samples its motion prior with NUTS (posterior predictive with
+    ``min(config.num_samples, draws)`` draws).
 
     Fits are shared between variants that differ only in rollout options (:data:`FIT_FIELDS`).
     """
+    from crowdgp.inference.residual_motion_nuts import posterior_draws
+    from crowdgp.inference.residual_predictor import fit_motion_nuts_on
+
     folds = training_folds(scene, config, num_folds, stride)
     split = train_split(scene, config.num_train)
     train_ids = split.train_ids
@@ -292,6 +307,9 @@ def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptio
     rows = []
     for name, opts in variants.items():
         t = time.time()
+        full_bayes = isinstance(opts, FullBayes)
+        adjustment = opts.adjustment if full_bayes else None
+        opts = opts.opts if full_bayes else opts
         parts = []
         for k, fold in enumerate(folds):
             if isinstance(opts, int):
@@ -311,7 +329,19 @@ def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptio
                                                     split.test_start_frame)
                         log(f"  motion fit fold {k}: {cache[mkey].params}")
                     motion = cache[mkey]
-                pred = ResidualPredictor(gp, config, motion=motion, opts=opts)
+                draws = None
+                if full_bayes:
+                    nkey = ("nuts", k, adjustment) + mkey[2:]
+                    if nkey not in cache:
+                        _, cache[nkey] = fit_motion_nuts_on(scene, fold.fit_ids, opts, config,
+                                                            split.test_start_frame, motion=motion,
+                                                            adjustment=adjustment)
+                        log(f"  motion NUTS fold {k}: {nuts_line(cache[nkey])}")
+                    tree = cache[nkey].tree
+                    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
+                    draws = posterior_draws(tree, min(config.num_samples, total))
+                pred = ResidualPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
+                                         name="crowdgp_nuts" if full_bayes else "crowdgp")
             parts.append(score_fold(scene, fold, pred, config))
         out = summarise(concat_scores(parts), config, name)
         rows += out
@@ -320,6 +350,18 @@ def run_ablation(scene: Scene, config: Config, variants: dict[str, ResidualOptio
             f"F[{r['ci_fde'][0]:+.2f},{r['ci_fde'][1]:+.2f}]c{r['cover50']:.2f},{r['cover90']:.2f}"
             f"x{r['collide']:.3f}/{r['cv_collide']:.3f}" for r in out))
     return rows
+
+
+def nuts_line(post) -> str:
+    """One line of a :class:`~crowdgp.inference.residual_motion_nuts.MotionPosterior`'s
+    diagnostics: the likelihood's power, the largest R-hat, the smallest bulk ESS, divergences, time."""
+    import arviz as az
+
+    summ = az.summary(post.tree, kind="diagnostics")
+    div = int(post.tree["sample_stats"]["diverging"].values.sum())
+    return (f"w = {post.adjustment.weight:.4f} ({int(post.adjustment.informed.sum())} informed "
+            f"directions), max R-hat {float(summ['r_hat'].max()):.3f}, min bulk ESS "
+            f"{float(summ['ess_bulk'].min()):.0f}, {div} divergences, {post.seconds:.0f} s")
 
 
 def markdown(rows: list[dict], title: str) -> str:
@@ -494,6 +536,8 @@ DEFAULT_VARIANTS = {
     "+ GP correction x0.5": ResidualOptions(gp_gain=0.5),
     "+ GP correction x1": ResidualOptions(gp_gain=1.0),
     "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),
+    "crowdgp default + full Bayes (NUTS motion prior)": FullBayes(ResidualOptions()),
+    "crowdgp default + full Bayes (curvature-adjusted)": FullBayes(ResidualOptions(), "curvature"),
 }
 
 
@@ -517,6 +561,8 @@ def main(argv=None) -> None:  # pragma: no cover - the measurement behind the do
     ap.add_argument("--variants", default="", help="comma-separated subset of DEFAULT_VARIANTS")
     ap.add_argument("--out", default="reports/beyond")
     ap.add_argument("--stem", default="fold_ablation", help="file name of the fold tables")
+    ap.add_argument("--nuts-warmup", type=int, default=500, help="NUTS warm-up of FullBayes variants")
+    ap.add_argument("--nuts-draws", type=int, default=500, help="NUTS draws per chain")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     scene = read_scene(args.scene)
@@ -528,7 +574,8 @@ def main(argv=None) -> None:  # pragma: no cover - the measurement behind the do
         write_text(out / "final_test.csv", final_csv(table, paired, coverage))
         write_text(out / "final_test.md", final_markdown(table, paired, coverage, cfg))
         return
-    cfg = Config(num_samples=args.samples, bootstrap_samples=args.bootstrap)
+    cfg = Config(num_samples=args.samples, bootstrap_samples=args.bootstrap,
+                 nuts_warmup=args.nuts_warmup, nuts_draws=args.nuts_draws)
     names = [v for v in args.variants.split(",") if v] or list(DEFAULT_VARIANTS)
     rows = run_ablation(scene, cfg, {k: DEFAULT_VARIANTS[k] for k in names}, stride=args.stride,
                         log=lambda m: print(m, flush=True))

@@ -26,9 +26,9 @@ from typing import NamedTuple
 import numpy as np
 
 #: methods whose Monte Carlo samples are kept and scored (``samples.nc``)
-SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp")
+SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp", "crowdgp_nuts")
 #: the order in which a pool starts methods: the slowest first, so the last to finish is short
-COST_ORDER = ("crowdgp", "ours_nuts", "igp", "ours", "ours_frozen", "social_force", "constant_velocity")
+COST_ORDER = ("crowdgp_nuts", "crowdgp", "ours_nuts", "igp", "ours", "ours_frozen", "social_force", "constant_velocity")
 
 
 class MethodJob(NamedTuple):
@@ -39,8 +39,10 @@ class MethodJob(NamedTuple):
         scene_dir: the scene folder. seconds_per_step: the scene's step.
         config_json: :meth:`Config.to_json`. protocols: the protocols to evaluate.
         scenarios: the ``paper`` scenarios (empty without that protocol).
-        extra: stage-key inputs beyond the run's (the posterior's SHA-256 for ``ours_nuts``).
-        posterior: ``posterior.nc`` for ``ours_nuts``, else ``None``.
+        extra: stage-key inputs beyond the run's (the posterior's SHA-256 for ``ours_nuts``, the
+            motion posterior's for ``crowdgp_nuts``).
+        posterior: ``posterior.nc`` for ``ours_nuts``, ``motion_posterior.nc`` for
+            ``crowdgp_nuts``, else ``None``.
         resume: reuse a finished stage whose key is unchanged. progress: tqdm bars.
     """
 
@@ -114,13 +116,19 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
             from crowdgp.modelfile import load_model
 
             fit = load_model(out / "model.nc").fit
-        if tree is None and job.posterior is not None:
+        motion_tree = None
+        if name == "crowdgp_nuts":
+            from crowdgp.inference.residual_motion_nuts import load_motion_posterior
+
+            motion_tree = load_motion_posterior(job.posterior)
+        elif tree is None and job.posterior is not None:
             from crowdgp.posteriorfile import load_posterior
 
             tree = load_posterior(job.posterior).tree
         split = train_split(scene, config.num_train)
         t0 = time.perf_counter()
-        predictor = build_predictors(scene, split, config, fit, [name], posterior=tree)[0]
+        predictor = build_predictors(scene, split, config, fit, [name], posterior=tree,
+                                     motion_posterior=motion_tree)[0]
         collector = SampleCollector(scene, config, [name]) if name in SAMPLED_METHODS else None
         ev = evaluate(scene, [predictor], config, protocols=job.protocols,
                       scenarios=list(job.scenarios) or None, progress=job.progress, sink=collector)

@@ -49,9 +49,12 @@ class Stages:
         return out
 
 
-def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence[str], *, posterior=None):
+def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence[str], *, posterior=None,
+                     motion_posterior=None):
     """Predictors of ``methods`` (registry names). ``ours*`` get the MAP ``fit``; ``ours_nuts``
-    also the NUTS ``posterior`` (a ``DataTree``; required for it)."""
+    also the NUTS ``posterior`` (a ``DataTree``; required for it), ``crowdgp_nuts`` the
+    ``motion_posterior`` (a ``DataTree`` or file of
+    :func:`crowdgp.inference.residual_motion_nuts.save_motion_posterior`; required for it)."""
     import crowdgp.inference.baseline_predictors  # noqa: F401  (registers the baselines)
     import crowdgp.inference.igp_predictor  # noqa: F401
     import crowdgp.inference.nuts_fit  # noqa: F401
@@ -68,6 +71,10 @@ def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence
             if posterior is None:
                 raise ValueError("method 'ours_nuts' needs a NUTS posterior (reproduce --inference nuts)")
             out.append(factory(scene, split, config, posterior=posterior))
+        elif name == "crowdgp_nuts":
+            if motion_posterior is None:
+                raise ValueError("method 'crowdgp_nuts' needs a motion posterior (reproduce --inference nuts)")
+            out.append(factory(scene, split, config, motion_posterior=motion_posterior))
         elif name.startswith("ours"):
             out.append(factory(scene, split, config, fit=fit))
         else:
@@ -182,15 +189,85 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     return loaded.tree, info
 
 
+def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, motion_posterior,
+                       progress: bool) -> dict:
+    """``motion_posterior.nc``: the NUTS posterior of crowdgp's motion prior (sampled now, with the
+    config's ``nuts_*`` settings, or copied from ``motion_posterior``), its ArviZ summary
+    (``motion_posterior_summary.csv`` / ``.md``, beside the MAP and the adjustment). Returns the
+    ``run.json`` block."""
+    import shutil
+
+    import arviz as az
+
+    from crowdgp.errors import ModelFileError
+    from crowdgp.inference.residual_motion_nuts import load_motion_posterior, save_motion_posterior
+    from crowdgp.inference.residual_predictor import fit_motion_nuts_on
+    from crowdgp.models.features import train_split
+    from crowdgp.models.residual_model import ResidualOptions
+    from crowdgp.scene import sha256_file
+
+    target = out / "motion_posterior.nc"
+    if motion_posterior is not None:
+        src = Path(motion_posterior)
+        tree = load_motion_posterior(src)
+        if tree.attrs.get("data_sha256") != scene.data_hash:
+            raise ModelFileError(f"{src}: sampled on data {str(tree.attrs.get('data_sha256'))[:12]}, "
+                                 f"this scene is {scene.data_hash[:12]}")
+        if src.resolve() != target.resolve():
+            with atomic_path(target) as tmp:
+                shutil.copyfile(src, tmp)
+        stages.note("motion nuts", f"motion posterior read from {src}")
+    else:
+        key = cache.key("motion_nuts")
+        if cache.lookup("motion_nuts", key) is not None:
+            stages.note("motion nuts", "reused (inputs unchanged)")
+        else:
+            split = train_split(scene, config.num_train)
+            _, post = stages.run("motion nuts", fit_motion_nuts_on, scene, split.train_ids,
+                                 ResidualOptions(), config, split.test_start_frame, progress=progress)
+            save_motion_posterior(target, post.tree, config, scene.data_hash)
+            cache.store("motion_nuts", key, [target], {"wall_seconds": post.seconds})
+    tree = load_motion_posterior(target)
+    summary = az.summary(tree, kind="all", round_to="none")
+    write_text(out / "motion_posterior_summary.csv", summary.to_csv())
+    const = tree["constant_data"].to_dataset()
+    div = int(tree["sample_stats"]["diverging"].values.sum())
+    md = ["# crowdgp's motion prior: NUTS posterior (magnitude-adjusted composite likelihood)", "",
+          f"Likelihood power w = {float(const.attrs['likelihood_scale']):.5f} (adjustment "
+          f"{float(const.attrs['weight']):.5f} over {int(const['informed'].values.sum())} informed "
+          f"directions of {const.sizes['direction']}; eigenvalues of H^-1 J: "
+          + ", ".join(f"{v:.3g}" for v in const["eigenvalues"].values) + f"); {div} divergences; "
+          f"{tree.attrs.get('num_chains')} chains x ({tree.attrs.get('num_warmup')} + "
+          f"{tree.attrs.get('num_samples')}).", "",
+          "| site | mean | sd | 5.5% | 94.5% | R-hat | bulk ESS | tail ESS |", "|---|---|---|---|---|---|---|---|"]
+    for name, row in summary.iterrows():
+        md.append(f"| {name} | {row['mean']:.4g} | {row['sd']:.3g} | {row['eti89_lb']:.4g} | "
+                  f"{row['eti89_ub']:.4g} | {row['r_hat']:.3f} | {row['ess_bulk']:.0f} | {row['ess_tail']:.0f} |")
+    write_text(out / "motion_posterior_summary.md", "\n".join(md) + "\n")
+    attrs = {k: tree.attrs[k] for k in ("num_chains", "num_warmup", "num_samples", "target_accept",
+                                        "max_tree_depth", "chain_method", "inference", "wall_seconds",
+                                        "likelihood_scale", "adjustment_weight", "code_version")
+             if k in tree.attrs}
+    attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in attrs.items()}
+    return {"motion_posterior_sha256": sha256_file(target), "sampler": attrs,
+            "max_r_hat": float(summary["r_hat"].max()), "min_ess_bulk": float(summary["ess_bulk"].min()),
+            "divergences": div}
+
+
 def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Sequence[str] = DEFAULT_METHODS,
               protocols: Sequence[str] = ("paper", "full"), progress: bool = True, inference: str = "map",
-              posterior: str | Path | None = None, resume: bool = True, jobs: int = 1) -> dict:
+              posterior: str | Path | None = None, resume: bool = True, jobs: int = 1,
+              motion_posterior: str | Path | None = None) -> dict:
     """Run the whole study; returns the ``run.json`` content.
 
     Args:
         inference: ``"map"`` (the paper) or ``"nuts"``: also sample the hyperparameter posterior
-            (or read ``posterior``), write its diagnostics and evaluate ``ours_nuts`` beside ``ours``.
+            (or read ``posterior``), write its diagnostics and evaluate ``ours_nuts`` beside ``ours``
+            (when ``ours`` is among ``methods``), and ``crowdgp_nuts`` beside ``crowdgp``.
         posterior: a posterior file from ``crowdgp fit --inference nuts`` to use instead of sampling.
+        motion_posterior: with ``inference="nuts"``, ``crowdgp_nuts`` is evaluated beside
+            ``crowdgp``; its motion-prior posterior is sampled (:func:`_motion_nuts_stage`) unless
+            this file (a ``motion_posterior.nc`` of an earlier run) is given.
         resume: reuse finished stages whose inputs are unchanged (:mod:`crowdgp.analysis.stage_cache`).
         jobs: evaluate this many methods at once in worker processes
             (:mod:`crowdgp.analysis.method_jobs`; the same outputs, byte for byte, as ``jobs=1``).
@@ -209,11 +286,15 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
 
     if inference not in ("map", "nuts"):
         raise ValueError(f"inference must be 'map' or 'nuts', got {inference!r}")
-    if posterior is not None and inference != "nuts":
-        raise ValueError("a posterior file needs inference='nuts'")
+    if (posterior is not None or motion_posterior is not None) and inference != "nuts":
+        from crowdgp.errors import ConfigError
+
+        raise ConfigError("a posterior file (--posterior, --motion-posterior) needs inference='nuts'")
     methods = list(methods)
-    if inference == "nuts" and "ours_nuts" not in methods:
+    if inference == "nuts" and "ours" in methods and "ours_nuts" not in methods:
         methods.append("ours_nuts")
+    if inference == "nuts" and "crowdgp" in methods and "crowdgp_nuts" not in methods:
+        methods.append("crowdgp_nuts")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(quiet=not progress)
@@ -234,15 +315,21 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         return {"fit": fitted["fit"]}
 
     tree, nuts_info = (None, None)
-    if inference == "nuts":  # the posterior stage reads the fit, and ours_nuts's job the posterior's hash
+    if "ours_nuts" in methods:  # the posterior stage reads the fit, and ours_nuts's job the posterior's hash
         prepare()
         prepare = None
         tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fitted["fit"], posterior, progress, jobs)
+    motion_info = None
+    if "crowdgp_nuts" in methods:
+        motion_info = _motion_nuts_stage(scene, config, out, cache, stages, motion_posterior, progress)
+    extra = {"ours_nuts": ({"posterior": nuts_info["posterior_sha256"]} if nuts_info else {}, "posterior.nc"),
+             "crowdgp_nuts": ({"motion_posterior": motion_info["motion_posterior_sha256"]} if motion_info
+                              else {}, "motion_posterior.nc")}
 
     method_jobs = [
         MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(), tuple(protocols),
-                  tuple(scenarios), {"posterior": nuts_info["posterior_sha256"]} if name == "ours_nuts" else {},
-                  str(out / "posterior.nc") if name == "ours_nuts" else None, resume, progress and jobs <= 1)
+                  tuple(scenarios), extra[name][0] if name in extra else {},
+                  str(out / extra[name][1]) if name in extra else None, resume, progress and jobs <= 1)
         for name in methods
     ]
 
@@ -318,6 +405,8 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     )
     if nuts_info is not None:
         run["nuts"] = nuts_info
+    if motion_info is not None:
+        run["motion_nuts"] = motion_info
     write_text(out / "run.json", json.dumps(run, indent=2, sort_keys=True) + "\n")
     if progress:
         print("\n".join(words))

@@ -232,9 +232,13 @@ def _reproduce_args(p):
     p.add_argument("--protocols", nargs="+", choices=("paper", "full"), default=["paper", "full"])
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--inference", choices=("map", "nuts"), default="map",
-                   help="nuts: also sample the hyperparameter posterior and evaluate ours_nuts beside ours")
+                   help="nuts: also sample the hyperparameter posterior and evaluate ours_nuts beside ours, "
+                        "and crowdgp_nuts (the motion prior's posterior) beside crowdgp")
     p.add_argument("--posterior", metavar="FILE", help="posterior file from `crowdgp fit --inference nuts` "
                                                       "(with --inference nuts: use it instead of sampling)")
+    p.add_argument("--motion-posterior", metavar="FILE",
+                   help="with --inference nuts: crowdgp's motion-prior posterior (motion_posterior.nc of "
+                        "an earlier run) to use instead of sampling it")
     p.add_argument("--no-resume", action="store_true", help="recompute every stage (default: reuse finished "
                                                            "stages whose config, data and code are unchanged)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",

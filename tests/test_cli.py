@@ -329,3 +329,43 @@ def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduc
     assert set(run["reused_stages"]) == {"fit", "evaluate_ours", "evaluate_constant_velocity"}
     for name in ("table.csv", "predictions.csv.gz", "samples.nc"):
         assert (out_dir / name).read_bytes() == (first_dir / name).read_bytes(), name
+
+
+# --- reproduce --inference nuts: crowdgp's full-Bayes twin ----------------------------------------
+
+
+def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitted, eth_dir, work):
+    """``--inference nuts`` with ``crowdgp`` (and not ``ours``) samples only the motion prior's
+    posterior (the quick config's 2 chains x (50 + 50)), evaluates ``crowdgp_nuts`` beside
+    ``crowdgp`` with sample-based rows, and a second run that is given the file predicts the same."""
+    from crowdgp.inference.residual_motion_nuts import load_motion_posterior
+
+    out_dir = work / "tmp" / "rn"
+    base = ["reproduce", *TINY, "--data", eth_dir, "--methods", "crowdgp", "constant_velocity",
+            "--inference", "nuts", "--no-progress", "--jobs", "1", "--protocols", "full"]
+    rc, _, err = run_cli([*base, "--out", out_dir])
+    assert rc == 0, err
+    tree = load_motion_posterior(out_dir / "motion_posterior.nc")
+    assert tree["posterior"].sizes["chain"] == TINY_CONFIG.nuts_chains
+    assert tree["posterior"].sizes["draw"] == TINY_CONFIG.nuts_draws
+    assert 0 < tree.attrs["likelihood_scale"] < 1  # the composite likelihood counts windows many times
+    assert not (out_dir / "posterior.nc").exists()  # ours was not asked for: no ours_nuts
+    summary = (out_dir / "motion_posterior_summary.csv").read_text().splitlines()
+    assert summary[0].split(",")[:3] == ["", "mean", "sd"] and any(r.startswith("pool,") for r in summary)
+    assert "Likelihood power w" in (out_dir / "motion_posterior_summary.md").read_text()
+    run = json.loads((out_dir / "run.json").read_text())
+    assert run["methods"] == ["crowdgp", "constant_velocity", "crowdgp_nuts"]
+    assert run["motion_nuts"]["divergences"] >= 0 and "nuts" not in run
+    table = read_table_csv(out_dir / "table.csv")
+    rows = {(r.method, r.metric) for r in table}
+    assert {("crowdgp_nuts", "ade"), ("crowdgp_nuts", "coverage_90"), ("crowdgp_nuts", "nll")} <= rows
+    assert "motion nuts" in run["stage_seconds"]
+
+    again = work / "tmp" / "rn2"
+    rc, _, err = run_cli([*base, "--out", again, "--motion-posterior", out_dir / "motion_posterior.nc"])
+    assert rc == 0, err
+    assert (again / "motion_posterior.nc").read_bytes() == (out_dir / "motion_posterior.nc").read_bytes()
+    assert (again / "table.csv").read_text() == (out_dir / "table.csv").read_text()
+    rc, _, err = run_cli([*base[:-2], "--inference", "map", "--out", again,
+                          "--motion-posterior", out_dir / "motion_posterior.nc"])
+    assert rc == 2 and "needs inference='nuts'" in err
