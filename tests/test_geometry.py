@@ -29,10 +29,12 @@ def homographies(draw) -> np.ndarray:
     return h * draw(st.floats(0.5, 2.0))  # H is defined up to scale
 
 
+#: pixel coordinates; subnormal ones (|x| < 2.2e-308) are excluded: their products with the
+#: homography lose relative precision, and no image coordinate is one (hypothesis found 2.2e-313)
 pixels = arrays(
     np.float64,
     st.tuples(st.integers(1, 5), st.just(2)),
-    elements=st.floats(-100.0, 740.0, allow_nan=False),
+    elements=st.floats(-100.0, 740.0, allow_nan=False, allow_subnormal=False),
 )
 
 
