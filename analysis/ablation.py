@@ -359,7 +359,8 @@ def nuts_line(post) -> str:
 
     summ = az.summary(post.tree, kind="diagnostics")
     div = int(post.tree["sample_stats"]["diverging"].values.sum())
-    return (f"w = {post.adjustment.weight:.4f} ({int(post.adjustment.informed.sum())} informed "
+    return (f"{post.tree.attrs.get('adjustment', 'magnitude')} adjustment, "
+            f"w = {post.adjustment.weight:.4f} ({int(post.adjustment.informed.sum())} informed "
             f"directions), max R-hat {float(summ['r_hat'].max()):.3f}, min bulk ESS "
             f"{float(summ['ess_bulk'].min()):.0f}, {div} divergences, {post.seconds:.0f} s")
 

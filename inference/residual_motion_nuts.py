@@ -19,7 +19,20 @@ coordinates of the fit (logit phi, log sigma_d, log sigma_u, log sigma_r, log ka
 Then the adjusted posterior's curvature ``w H`` has the trace of the sandwich information
 ``H J^-1 H`` relative to ``H`` (both ``tr(H^-1 (.))`` equal ``p``): a single power cannot match
 every direction, and :class:`CompositeAdjustment` keeps the eigenvalues of ``H^-1 J``, which say
-how unequal the directions are (all equal: the adjustment is exact).
+how unequal the directions are (all equal: the adjustment is exact). On ETH's 50 training
+pedestrians they range from 0.09 to 387 (``w = 0.0159``): the composite likelihood overcounts the
+information ~60x on average, very unequally.
+
+Curvature adjustment (``adjustment="curvature"``; Ribatet et al. 2012, Sec. 3.2, after Chandler &
+Bate 2007): the likelihood is evaluated at ``theta* + C (theta - theta*)`` (:func:`curvature_map`),
+``C^T H C = H J^-1 H``, so the adjusted posterior has the sandwich curvature in every informed
+direction, not only on average. ``C`` is built in ``H``'s eigenbasis (informed block
+``diag(lam)^-1/2 A^1/2``, ``A = H_k J_k^-1 H_k``, symmetric root; identity on the other
+directions).
+
+Directions where ``l_c`` curves less than the prior (eigenvalue of ``H`` at most
+:data:`PRIOR_PRECISION`; on ETH two: ``sigma_u`` along, whose MAP is ~0.01 px/step, and ``phi``
+along, ~1) carry no information to adjust and are left out of both adjustments.
 
 Sampling (:func:`fit_motion_nuts`): NumPyro ``NUTS`` with a dense mass matrix, chains started at
 the MAP plus a draw from twice the Laplace covariance of the adjusted posterior (overdispersed
