@@ -413,25 +413,94 @@ def final_test(scene: Scene, config: Config, opts: ResidualOptions | None = None
     paired, coverage = {}, {}
     for protocol, ev in evals.items():
         table += compute_table(ev.rows, config)
-        pp = per_prediction(ev.rows)
+        paired.update(paired_differences(per_prediction(ev.rows), "crowdgp", "constant_velocity",
+                                         config))
+        coverage.update(_coverage(scene, rec.calls, protocol, config))
+    return table, paired, coverage, evals
+
+
+def paired_differences(pp, method: str, baseline: str, config: Config) -> dict:
+    """``{(protocol, metric, H, units): (diff, low, high)}`` of ``method - baseline`` ADE/FDE over
+    the same predictions (:class:`~crowdgp.analysis.table.PerPrediction` ``pp``), with the paired
+    bootstrap interval of :func:`crowdgp.analysis.metrics.paired_bootstrap_ci`: pedestrians
+    resampled, within scenarios on ``paper`` (whose mean is the mean of scenario means).
+
+    Raises:
+        ValueError: the two methods were not scored on the same predictions.
+    """
+    paired = {}
+    for protocol in sorted(set(pp.protocol)):
         for units in ("px", "m"):
             for h in config.horizons:
-                sel = {m: (pp.method == m) & (pp.units == units) & (pp.horizon == h)
-                       for m in ("crowdgp", "constant_velocity")}
-                ka = _keys(pp, sel["crowdgp"])
-                kb = _keys(pp, sel["constant_velocity"])
-                assert np.array_equal(ka, kb), "methods scored on different predictions"
-                groups = pp.agent_id[sel["crowdgp"]]
-                strata = pp.scenario[sel["crowdgp"]] if protocol == "paper" else None
+                base = (pp.protocol == protocol) & (pp.units == units) & (pp.horizon == h)
+                sel = {m: base & (pp.method == m) for m in (method, baseline)}
+                if not sel[method].any():
+                    continue
+                if not np.array_equal(_keys(pp, sel[method]), _keys(pp, sel[baseline])):
+                    raise ValueError(f"{method} and {baseline} were scored on different "
+                                     f"predictions ({protocol}, H = {h})")
+                groups = pp.agent_id[sel[method]]
+                strata = pp.scenario[sel[method]] if protocol == "paper" else None
                 for metric in ("ade", "fde"):
-                    a = getattr(pp, metric)[sel["crowdgp"]]
-                    b = getattr(pp, metric)[sel["constant_velocity"]]
+                    a = getattr(pp, metric)[sel[method]]
+                    b = getattr(pp, metric)[sel[baseline]]
                     ci = paired_bootstrap_ci(a, b, groups, [config.bootstrap_seed, h],
                                              config.bootstrap_samples, strata=strata)
                     d = (a - b).mean() if strata is None else _strata_mean(a - b, strata)
                     paired[(protocol, metric, h, units)] = (d, ci.low, ci.high)
-        coverage.update(_coverage(scene, rec.calls, protocol, config))
-    return table, paired, coverage, evals
+    return paired
+
+
+def paired_from_outputs(out_dir, methods, config: Config, baseline: str = "constant_velocity"):
+    """Paired differences against ``baseline`` recomputed from a ``reproduce`` folder's
+    ``predictions.csv.gz``, plus its ``table.csv`` rows: ``(paired {method: dict}, table)``."""
+    from pathlib import Path
+
+    from crowdgp.analysis.evaluate import read_predictions
+    from crowdgp.analysis.table import read_table_csv
+
+    out_dir = Path(out_dir)
+    pp = per_prediction(read_predictions(out_dir / "predictions.csv.gz"))
+    paired = {m: paired_differences(pp, m, baseline, config) for m in methods}
+    return paired, read_table_csv(out_dir / "table.csv")
+
+
+def paired_markdown(paired: dict, table, config: Config, baseline: str = "constant_velocity") -> str:
+    """Per protocol and method: ADE/FDE (px), the paired difference to ``baseline``, coverage of
+    the 50% / 90% regions and the predicted-collision rate (both from ``table.csv``)."""
+    idx = {(r.protocol, r.method, r.metric, r.horizon, r.units): r for r in table}
+    lines = []
+    for protocol in PROTOCOLS:
+        lines += [f"### {protocol} protocol (px; diff = method - {baseline} [paired 95%])", "",
+                  "| method | H | ADE | diff [95% CI] | FDE | diff [95% CI] | cov50 | cov90 | "
+                  "collide | CV collide |", "|" + "---|" * 10]
+        for method, pair in paired.items():
+            for h in config.horizons:
+                if (protocol, "ade", h, "px") not in pair:
+                    continue
+                cells = [method, str(h)]
+                for metric in ("ade", "fde"):
+                    a = idx[(protocol, method, metric, h, "px")]
+                    d, lo, hi = pair[(protocol, metric, h, "px")]
+                    cells += [f"{a.value:.2f}", f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"]
+                for metric in ("coverage_50", "coverage_90"):
+                    r = idx.get((protocol, method, metric, h, "fraction"))
+                    cells.append(f"{r.value:.3f}" if r else "")
+                for m in (method, baseline):
+                    r = idx.get((protocol, m, "collision_rate", h, "fraction"))
+                    cells.append(f"{r.value:.3f}" if r else "")
+                lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def paired_csv(paired: dict, baseline: str = "constant_velocity") -> str:
+    """``method,protocol,metric,horizon,units,diff,ci_low,ci_high`` of :func:`paired_from_outputs`."""
+    out = ["method,protocol,metric,horizon,units,diff,ci_low,ci_high"]
+    for method, pair in paired.items():
+        for (protocol, metric, h, units), (d, lo, hi) in sorted(pair.items()):
+            out.append(f"{method}-{baseline},{protocol},{metric},{h},{units},{d:.6g},{lo:.6g},{hi:.6g}")
+    return "\n".join(out) + "\n"
 
 
 def _keys(pp, sel):
@@ -556,6 +625,10 @@ def main(argv=None) -> None:  # pragma: no cover - the measurement behind the do
     ap = argparse.ArgumentParser(prog="python -m crowdgp.analysis.ablation")
     ap.add_argument("scene")
     ap.add_argument("--final", action="store_true")
+    ap.add_argument("--paired-from", metavar="DIR",
+                    help="no new predictions: paired differences to constant velocity of --methods, "
+                         "recomputed from a reproduce folder's predictions.csv.gz (STEM.{md,csv})")
+    ap.add_argument("--methods", default="crowdgp,crowdgp_nuts", help="methods of --paired-from")
     ap.add_argument("--samples", type=int, default=32)
     ap.add_argument("--stride", type=int, default=3)
     ap.add_argument("--bootstrap", type=int, default=300)
@@ -569,6 +642,15 @@ def main(argv=None) -> None:  # pragma: no cover - the measurement behind the do
     scene = read_scene(args.scene)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.paired_from:
+        import json
+
+        run = json.loads((Path(args.paired_from) / "run.json").read_text())
+        cfg = Config.from_dict(run["config"])
+        paired, table = paired_from_outputs(args.paired_from, args.methods.split(","), cfg)
+        write_text(out / f"{args.stem}.csv", paired_csv(paired))
+        write_text(out / f"{args.stem}.md", paired_markdown(paired, table, cfg))
+        return
     if args.final:
         cfg = Config(num_samples=args.samples, full_frame_stride=1)
         table, paired, coverage, _ = final_test(scene, cfg)
