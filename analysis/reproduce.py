@@ -142,38 +142,51 @@ def _fit_stage(scene, config, out: Path, cache, stages):
     return fit
 
 
+def _posterior_file(stages, cache, stage: str, label: str, what: str, target: Path, src,
+                    data_hash_of, data_hash: str, sample) -> None:
+    """Make ``target``: copy it from ``src`` (an earlier run's file, whose ``data_hash_of(src)``
+    must be this scene's ``data_hash``), else reuse it while the stage cache holds it, else
+    ``sample()`` it (which writes ``target`` and returns the stage payload)."""
+    import shutil
+
+    from crowdgp.errors import ModelFileError
+
+    if src is not None:
+        src = Path(src)
+        found = data_hash_of(src)
+        if found != data_hash:
+            raise ModelFileError(f"{src}: sampled on data {str(found)[:12]}, this scene is {data_hash[:12]}")
+        if src.resolve() != target.resolve():
+            with atomic_path(target) as tmp:
+                shutil.copyfile(src, tmp)
+        stages.note(label, f"{what} read from {src}")
+        return
+    key = cache.key(stage)
+    if cache.lookup(stage, key) is not None:
+        stages.note(label, "reused (inputs unchanged)")
+        return
+    cache.store(stage, key, [target], sample())
+
+
 def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progress: bool, jobs: int = 1) -> tuple:
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
-    import shutil
-
     from crowdgp.analysis.diagnostics import diagnostics_report
     from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
     from crowdgp.analysis.prior_check import run_prior_check
-    from crowdgp.errors import ModelFileError
     from crowdgp.inference.nuts_fit import run_nuts_fit
     from crowdgp.posteriorfile import load_posterior, save_posterior
     from crowdgp.scene import sha256_file
 
     target = out / "posterior.nc"
-    if posterior is not None:
-        src = Path(posterior)
-        loaded = load_posterior(src)
-        if loaded.data_hash != scene.data_hash:
-            raise ModelFileError(f"{src}: sampled on data {loaded.data_hash[:12]}, this scene is {scene.data_hash[:12]}")
-        if src.resolve() != target.resolve():
-            with atomic_path(target) as tmp:
-                shutil.copyfile(src, tmp)
-        stages.note("nuts", f"posterior read from {src}")
-    else:
-        key = cache.key("nuts")
-        if cache.lookup("nuts", key) is not None:
-            stages.note("nuts", "reused (inputs unchanged)")
-        else:
-            nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress, workers=jobs)
-            save_posterior(target, nf.posterior, config, scene.data_hash, scene.destinations_px)
-            cache.store("nuts", key, [target], {"wall_seconds": nf.wall_seconds,
-                                                "gp_seconds": np.asarray(nf.seconds).tolist()})
+
+    def sample() -> dict:
+        nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress, workers=jobs)
+        save_posterior(target, nf.posterior, config, scene.data_hash, scene.destinations_px)
+        return {"wall_seconds": nf.wall_seconds, "gp_seconds": np.asarray(nf.seconds).tolist()}
+
+    _posterior_file(stages, cache, "nuts", "nuts", "posterior", target, posterior,
+                    lambda src: load_posterior(src).data_hash, scene.data_hash, sample)
     loaded = load_posterior(target)
     report = stages.run("diagnostics", diagnostics_report, loaded.tree, out / "diagnostics")
     run_prior_check(scene, config, out / "diagnostics" / "prior_check.png")
@@ -195,11 +208,8 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     config's ``nuts_*`` settings, or copied from ``motion_posterior``), its ArviZ summary
     (``motion_posterior_summary.csv`` / ``.md``, beside the MAP and the adjustment). Returns the
     ``run.json`` block."""
-    import shutil
-
     import arviz as az
 
-    from crowdgp.errors import ModelFileError
     from crowdgp.inference.residual_motion_nuts import load_motion_posterior, save_motion_posterior
     from crowdgp.inference.residual_predictor import fit_motion_nuts_on
     from crowdgp.models.features import train_split
@@ -207,32 +217,24 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     from crowdgp.scene import sha256_file
 
     target = out / "motion_posterior.nc"
-    if motion_posterior is not None:
-        src = Path(motion_posterior)
-        tree = load_motion_posterior(src)
-        if tree.attrs.get("data_sha256") != scene.data_hash:
-            raise ModelFileError(f"{src}: sampled on data {str(tree.attrs.get('data_sha256'))[:12]}, "
-                                 f"this scene is {scene.data_hash[:12]}")
-        if src.resolve() != target.resolve():
-            with atomic_path(target) as tmp:
-                shutil.copyfile(src, tmp)
-        stages.note("motion nuts", f"motion posterior read from {src}")
-    else:
-        key = cache.key("motion_nuts")
-        if cache.lookup("motion_nuts", key) is not None:
-            stages.note("motion nuts", "reused (inputs unchanged)")
-        else:
-            split = train_split(scene, config.num_train)
-            _, post = stages.run("motion nuts", fit_motion_nuts_on, scene, split.train_ids,
-                                 ResidualOptions(), config, split.test_start_frame, progress=progress)
-            save_motion_posterior(target, post.tree, config, scene.data_hash)
-            cache.store("motion_nuts", key, [target], {"wall_seconds": post.seconds})
+
+    def sample() -> dict:
+        split = train_split(scene, config.num_train)
+        _, post = stages.run("motion nuts", fit_motion_nuts_on, scene, split.train_ids,
+                             ResidualOptions(), config, split.test_start_frame, progress=progress)
+        save_motion_posterior(target, post.tree, config, scene.data_hash)
+        return {"wall_seconds": post.seconds}
+
+    _posterior_file(stages, cache, "motion_nuts", "motion nuts", "motion posterior", target,
+                    motion_posterior, lambda src: load_motion_posterior(src).attrs.get("data_sha256"),
+                    scene.data_hash, sample)
     tree = load_motion_posterior(target)
     summary = az.summary(tree, kind="all", round_to="none")
     write_text(out / "motion_posterior_summary.csv", summary.to_csv())
     const = tree["constant_data"].to_dataset()
     div = int(tree["sample_stats"]["diverging"].values.sum())
-    md = ["# crowdgp's motion prior: NUTS posterior (magnitude-adjusted composite likelihood)", "",
+    kind = tree.attrs.get("adjustment", "magnitude")
+    md = [f"# crowdgp's motion prior: NUTS posterior ({kind}-adjusted composite likelihood)", "",
           f"Likelihood power w = {float(const.attrs['likelihood_scale']):.5f} (adjustment "
           f"{float(const.attrs['weight']):.5f} over {int(const['informed'].values.sum())} informed "
           f"directions of {const.sizes['direction']}; eigenvalues of H^-1 J: "
