@@ -369,3 +369,9 @@ def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitt
     rc, _, err = run_cli([*base[:-2], "--inference", "map", "--out", again,
                           "--motion-posterior", out_dir / "motion_posterior.nc"])
     assert rc == 2 and "needs inference='nuts'" in err
+    other = tree.copy()
+    other.attrs["data_sha256"] = "0" * 64
+    other.to_netcdf(work / "tmp" / "other_scene.nc", engine="h5netcdf")
+    rc, _, err = run_cli([*base, "--out", work / "tmp" / "rn3", "--motion-posterior",
+                          work / "tmp" / "other_scene.nc"])
+    assert rc == 2 and "other_scene.nc: sampled on data 000000000000" in err
