@@ -126,7 +126,9 @@ print(f"frame {frame}: {len(forecast.agent_ids)} agents; samples {forecast.sampl
 # %% [markdown]
 # ## 7. The table: both protocols (quick run: the paper's protocol on one scenario), MAP vs NUTS
 # `reproduce` with `inference="nuts"` and the posterior above evaluates `ours` (MAP) and
-# `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`.
+# `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
+# run also evaluates `crowdgp` and its full-Bayes twin `crowdgp_nuts`, whose motion-prior posterior
+# (magnitude-adjusted composite likelihood, ~10 min of NUTS) it samples into `motion_posterior.nc`.
 
 # %%
 from crowdgp.analysis.reproduce import DEFAULT_METHODS, reproduce
@@ -140,6 +142,11 @@ table = read_table_csv(OUT / "reproduction" / "table.csv")
 for r in table:
     if r.protocol == "paper" and r.units in ("px", "nats") and r.horizon == max(config.horizons):
         print(f"{r.method:>18} {r.metric:>12} H={r.horizon}: {r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}] {r.units}")
+
+# %%
+motion_summary = OUT / "reproduction" / "motion_posterior_summary.md"
+if motion_summary.exists():  # full run only: crowdgp's motion prior, posterior summary (ArviZ)
+    print(motion_summary.read_text())
 
 # %% [markdown]
 # ## 8. Every number recomputes from the exported files
