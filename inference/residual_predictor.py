@@ -165,7 +165,7 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
             ``DataTree`` or a file of :func:`~crowdgp.inference.residual_motion_nuts.save_motion_posterior`;
             ``None`` samples one now with the config's ``nuts_*`` settings (minutes).
         The posterior predictive uses ``K = config.nuts_predict_draws`` draws (0: one per Monte Carlo
-        sample, at most the number of draws).
+        sample), at most the number of draws and of samples.
     """
     from crowdgp.inference.residual_motion_nuts import (
         MotionPosterior,
@@ -187,7 +187,7 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
                                  f"{str(tree.attrs.get('data_sha256'))[:12]}, this scene is "
                                  f"{scene.data_hash[:12]}")
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
-    k = config.nuts_predict_draws or min(config.num_samples, total)
-    draws = posterior_draws(tree, min(k, total))
+    k = config.nuts_predict_draws or config.num_samples
+    draws = posterior_draws(tree, min(k, total, config.num_samples))  # more draws than samples: unused
     return ResidualPredictor(base.fit, config, motion=base.motion, opts=base.opts,
                              name="crowdgp_nuts", motion_draws=draws)
