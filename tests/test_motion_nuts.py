@@ -267,10 +267,11 @@ def test_curvature_adjustment_gives_the_sandwich_curvature(windows, map_fit):
                                    atol=1e-8 * np.abs(adj.hessian).max())
 
 
-def test_curvature_adjusted_nuts_runs(windows, map_fit):
+@pytest.mark.parametrize("adjustment", ["curvature", "none"])
+def test_curvature_adjusted_and_unadjusted_nuts_run(windows, map_fit, adjustment):
     post = rmn.fit_motion_nuts(windows, map_fit, key=jax.random.key(1), num_chains=1, num_warmup=20,
-                               num_samples=10, max_tree_depth=4, adjustment="curvature")
-    assert post.tree.attrs["adjustment"] == "curvature" and post.tree.attrs["likelihood_scale"] == 1.0
+                               num_samples=10, max_tree_depth=4, adjustment=adjustment)
+    assert post.tree.attrs["adjustment"] == adjustment and post.tree.attrs["likelihood_scale"] == 1.0
     assert np.all(np.isfinite(post.tree["posterior"]["phi"].values))
     with pytest.raises(ValueError, match="adjustment must be one of"):
         rmn.fit_motion_nuts(windows, map_fit, key=jax.random.key(1), adjustment="sandwich")
