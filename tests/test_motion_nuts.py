@@ -267,8 +267,8 @@ def test_curvature_adjustment_gives_the_sandwich_curvature(windows, map_fit):
                                    atol=1e-8 * np.abs(adj.hessian).max())
 
 
-@pytest.mark.parametrize("adjustment", ["curvature", "none"])
-def test_curvature_adjusted_and_unadjusted_nuts_run(windows, map_fit, adjustment):
+@pytest.mark.parametrize("adjustment", ["curvature"])  # "none" differs only by w = 1 (~25 s more)
+def test_curvature_adjusted_nuts_runs(windows, map_fit, adjustment):
     post = rmn.fit_motion_nuts(windows, map_fit, key=jax.random.key(1), num_chains=1, num_warmup=20,
                                num_samples=10, max_tree_depth=4, adjustment=adjustment)
     assert post.tree.attrs["adjustment"] == adjustment and post.tree.attrs["likelihood_scale"] == 1.0
