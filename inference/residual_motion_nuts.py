@@ -182,14 +182,14 @@ def composite_adjustment(windows: MotionWindows, fit: MotionFit, flags: MotionFl
     Raises:
         ValueError: fewer than 2 pedestrians, or no direction is informed.
     """
+    peds, cluster = np.unique(windows.ped_ids, return_inverse=True)
+    if len(peds) < 2:
+        raise ValueError(f"composite_adjustment: need windows of >= 2 pedestrians, got {len(peds)}")
     u = np.asarray(unconstrained(fit.params, flags))
     data = tuple(jnp.asarray(a) for a in windows[:5])
     scores, hess = _scores_and_hessian(jnp.asarray(u), data, flags)
     scores, h = np.asarray(scores), -np.asarray(hess)
     h = 0.5 * (h + h.T)
-    peds, cluster = np.unique(windows.ped_ids, return_inverse=True)
-    if len(peds) < 2:
-        raise ValueError(f"composite_adjustment: need windows of >= 2 pedestrians, got {len(peds)}")
     per_ped = np.zeros((len(peds), len(u)))
     np.add.at(per_ped, cluster, scores)
     j = per_ped.T @ per_ped
