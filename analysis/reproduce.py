@@ -149,13 +149,11 @@ def _posterior_file(stages, cache, stage: str, label: str, what: str, target: Pa
     ``sample()`` it (which writes ``target`` and returns the stage payload)."""
     import shutil
 
-    from crowdgp.errors import ModelFileError
+    from crowdgp.fileformat import check_data_hash
 
     if src is not None:
         src = Path(src)
-        found = data_hash_of(src)
-        if found != data_hash:
-            raise ModelFileError(f"{src}: sampled on data {str(found)[:12]}, this scene is {data_hash[:12]}")
+        check_data_hash(src, data_hash_of(src), data_hash)
         if src.resolve() != target.resolve():
             with atomic_path(target) as tmp:
                 shutil.copyfile(src, tmp)

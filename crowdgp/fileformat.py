@@ -79,3 +79,10 @@ def check_checksum(attrs, path: str | Path, digest: Callable[[], str]) -> None:
     """The stored ``content_sha256`` equals ``digest()`` (computed only when the file has one)."""
     if attrs.get("content_sha256") != digest():
         raise ModelFileError(f"{Path(path)}: content checksum mismatch: the file was modified or damaged")
+
+
+def check_data_hash(path: str | Path, found, expected: str) -> None:
+    """A posterior read from ``path`` was sampled on this scene's data: its recorded SHA-256
+    ``found`` equals ``expected``; else ``sampled on data <found>, this scene is <expected>``."""
+    if found != expected:
+        raise ModelFileError(f"{path}: sampled on data {str(found)[:12]}, this scene is {expected[:12]}")

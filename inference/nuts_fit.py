@@ -408,14 +408,11 @@ def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: st
         tree, point = posterior.posterior, posterior.fit
     else:
         if not isinstance(posterior, xr.DataTree):
+            from crowdgp.fileformat import check_data_hash
             from crowdgp.posteriorfile import load_posterior
 
             loaded = load_posterior(posterior)
-            if loaded.data_hash != scene.data_hash:
-                from crowdgp.errors import ModelFileError
-
-                raise ModelFileError(f"{posterior}: sampled on data {loaded.data_hash[:12]}, "
-                                     f"this scene is {scene.data_hash[:12]}")
+            check_data_hash(posterior, loaded.data_hash, scene.data_hash)
             posterior = loaded.tree
         tree, point = posterior, median_fit(posterior, jitter=config.jitter)
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]

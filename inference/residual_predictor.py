@@ -179,13 +179,10 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
                                                  split.test_start_frame, motion=base.motion)
     tree = motion_posterior.tree if isinstance(motion_posterior, MotionPosterior) else motion_posterior
     if not hasattr(tree, "children"):
-        tree = load_motion_posterior(tree)
-        if tree.attrs.get("data_sha256") != scene.data_hash:
-            from crowdgp.errors import ModelFileError
+        from crowdgp.fileformat import check_data_hash
 
-            raise ModelFileError(f"{motion_posterior}: sampled on data "
-                                 f"{str(tree.attrs.get('data_sha256'))[:12]}, this scene is "
-                                 f"{scene.data_hash[:12]}")
+        tree = load_motion_posterior(tree)
+        check_data_hash(motion_posterior, tree.attrs.get("data_sha256"), scene.data_hash)
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
     k = config.nuts_predict_draws or config.num_samples
     draws = posterior_draws(tree, min(k, total, config.num_samples))  # more draws than samples: unused

@@ -370,3 +370,13 @@ def test_netcdf_is_opened_only_with_h5netcdf():
              if re.search(r"\b(?:open_dataset|open_datatree|open_dataarray|load_dataset|open_mfdataset)\(", c)]
     assert opens, "expected the model and posterior loaders here"
     assert all('engine="h5netcdf"' in c for _, _, c in opens), opens
+
+
+def test_a_posterior_of_other_data_is_refused_naming_file_and_hashes():
+    from crowdgp.fileformat import check_data_hash
+
+    check_data_hash("p.nc", "ab" * 32, "ab" * 32)
+    with pytest.raises(ModelFileError, match=r"p.nc: sampled on data 000000000000, this scene is abababababab"):
+        check_data_hash("p.nc", "0" * 64, "ab" * 32)
+    with pytest.raises(ModelFileError, match="sampled on data None"):
+        check_data_hash("p.nc", None, "ab" * 32)  # a file without the attribute
