@@ -292,12 +292,12 @@ def run_ablation(scene: Scene, config: Config,
                  variants: dict[str, ResidualOptions | FullBayes | int], *,
                  num_folds: int = 2, stride: int = 1, log=print) -> list[dict]:
     """Every variant on every fold; an ``int`` variant is :class:`SmoothedCV` of that window, a
-    :class:`FullBayes` one samples its motion prior with NUTS (posterior predictive with
-    ``min(config.num_samples, draws)`` draws).
+    :class:`FullBayes` one samples its motion prior with NUTS (posterior predictive with the
+    draws of :func:`~crowdgp.inference.residual_motion_nuts.prediction_draws`).
 
     Fits are shared between variants that differ only in rollout options (:data:`FIT_FIELDS`).
     """
-    from crowdgp.inference.residual_motion_nuts import posterior_draws
+    from crowdgp.inference.residual_motion_nuts import prediction_draws
     from crowdgp.inference.residual_predictor import fit_motion_nuts_on
 
     folds = training_folds(scene, config, num_folds, stride)
@@ -337,9 +337,7 @@ def run_ablation(scene: Scene, config: Config,
                                                             split.test_start_frame, motion=motion,
                                                             adjustment=adjustment)
                         log(f"  motion NUTS fold {k}: {nuts_line(cache[nkey])}")
-                    tree = cache[nkey].tree
-                    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
-                    draws = posterior_draws(tree, min(config.num_samples, total))
+                    draws = prediction_draws(cache[nkey].tree, config)
                 pred = ResidualPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
                                          name="crowdgp_nuts" if full_bayes else "crowdgp")
             parts.append(score_fold(scene, fold, pred, config))

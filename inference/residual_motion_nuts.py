@@ -359,6 +359,15 @@ def posterior_draws(tree: xr.DataTree, num_draws: int | None = None) -> MotionPa
     return params
 
 
+def prediction_draws(tree: xr.DataTree, config: Config) -> MotionParams:
+    """The draws a posterior-predictive rollout uses: ``K = config.nuts_predict_draws`` (0: one per
+    Monte Carlo sample), at most the posterior's draws and ``config.num_samples`` (more draws than
+    samples would only be cut off, :func:`~crowdgp.inference.residual_rollout.simulate_motion_draws`)."""
+    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
+    k = config.nuts_predict_draws or config.num_samples
+    return posterior_draws(tree, min(k, total, config.num_samples))
+
+
 def save_motion_posterior(path: str | Path, tree: xr.DataTree, config: Config, data_hash: str) -> Path:
     """Write ``tree`` atomically to netCDF with provenance (config, data hash, code version)."""
     path = Path(path)

@@ -164,13 +164,13 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
         motion_posterior: a :class:`~crowdgp.inference.residual_motion_nuts.MotionPosterior`, its
             ``DataTree`` or a file of :func:`~crowdgp.inference.residual_motion_nuts.save_motion_posterior`;
             ``None`` samples one now with the config's ``nuts_*`` settings (minutes).
-        The posterior predictive uses ``K = config.nuts_predict_draws`` draws (0: one per Monte Carlo
-        sample), at most the number of draws and of samples.
+        The posterior predictive uses the draws of
+        :func:`~crowdgp.inference.residual_motion_nuts.prediction_draws`.
     """
     from crowdgp.inference.residual_motion_nuts import (
         MotionPosterior,
         load_motion_posterior,
-        posterior_draws,
+        prediction_draws,
     )
 
     base = build(scene, split, config, opts=opts, fit=fit, motion=motion)
@@ -183,8 +183,5 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
 
         tree = load_motion_posterior(tree)
         check_data_hash(motion_posterior, tree.attrs.get("data_sha256"), scene.data_hash)
-    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
-    k = config.nuts_predict_draws or config.num_samples
-    draws = posterior_draws(tree, min(k, total, config.num_samples))  # more draws than samples: unused
     return ResidualPredictor(base.fit, config, motion=base.motion, opts=base.opts,
-                             name="crowdgp_nuts", motion_draws=draws)
+                             name="crowdgp_nuts", motion_draws=prediction_draws(tree, config))

@@ -177,6 +177,12 @@ def test_posterior_draws_are_evenly_spaced(posterior):
         rmn.posterior_draws(posterior.tree, 61)
 
 
+@pytest.mark.parametrize(("samples", "draws", "want"), [(8, 0, 8), (8, 5, 5), (8, 50, 8), (100, 0, 60)])
+def test_prediction_draws_are_bounded_by_samples_and_draws(posterior, samples, draws, want):
+    cfg = Config(num_samples=samples, nuts_predict_draws=draws)
+    assert rmn.prediction_draws(posterior.tree, cfg).phi.shape == (want, 2)
+
+
 def test_motion_posterior_file_round_trip_and_bad_files(posterior, tmp_path):
     path = rmn.save_motion_posterior(tmp_path / "motion_posterior.nc", posterior.tree, Config(), "abc")
     back = rmn.load_motion_posterior(path)
