@@ -198,13 +198,13 @@ def composite_adjustment(windows: MotionWindows, fit: MotionFit, flags: MotionFl
     if not informed.any():
         raise ValueError("composite_adjustment: the likelihood curves less than the prior in every "
                          f"direction (eigenvalues of -H: {lam})")
+    lk, v = lam[informed], vec[:, informed]  # H_k = diag(lk) on the informed eigenvectors V_k
     # H_k^-1 J_k is similar to the symmetric L^-1/2 V_k^T J V_k L^-1/2: real, non-negative eigenvalues
-    vk = vec[:, informed] / np.sqrt(lam[informed])
+    vk = v / np.sqrt(lk)
     eig = np.linalg.eigvalsh(vk.T @ j @ vk)
     weight = float(informed.sum()) / float(np.sum(eig))
-    # curvature: on the informed eigenvectors V_k (H_k = diag lam_k), C_k = lam_k^-1/2 A^1/2 with
-    # A = H_k J_k^-1 H_k (symmetric root), so C_k^T H_k C_k = A; identity on the other directions
-    lk, v = lam[informed], vec[:, informed]
+    # curvature: C_k = lk^-1/2 A^1/2 with A = H_k J_k^-1 H_k (symmetric root), so C_k^T H_k C_k =
+    # A; identity on the other directions
     jk = v.T @ j @ v
     target = (lk[:, None] * np.linalg.solve(jk, np.diag(lk)))
     ev, evec = np.linalg.eigh(0.5 * (target + target.T))

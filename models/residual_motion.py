@@ -39,6 +39,7 @@ Priors (weak): ``phi ~ Beta(2, 1)``, ``sqrt(q_d) ~ LogNormal(log 0.5, 1.5)`` px/
 
 from __future__ import annotations
 
+import contextlib
 from typing import NamedTuple
 
 import jax
@@ -281,12 +282,12 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
     mu, var = jax.vmap(lambda h, hm, sp: window_moments(params, h, hm, sp, horizon))(
         hist, hist_mask, jnp.asarray(speed))
     obs_mask = jnp.broadcast_to(future_mask[..., None], mu.shape)
-    obs = None if future is None else jnp.asarray(future)
-    if likelihood_scale == 1.0:
-        numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask), obs=obs)
-    else:
-        with numpyro.handlers.scale(scale=likelihood_scale):
-            numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask), obs=obs)
+    # w = 1 (the MAP) adds no handler, so the MAP's program is the one without the adjustment
+    power = contextlib.nullcontext() if likelihood_scale == 1.0 else numpyro.handlers.scale(
+        scale=likelihood_scale)
+    with power:
+        numpyro.sample("y", dist.Normal(mu, jnp.sqrt(var)).mask(obs_mask),
+                       obs=None if future is None else jnp.asarray(future))
 
 
 def params_from_sites(sites: dict) -> MotionParams:
