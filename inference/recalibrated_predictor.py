@@ -1,0 +1,200 @@
+"""crowdgp with online recalibration: ``crowdgp_cal`` and ``crowdgp_nuts_cal`` (issue 8).
+
+The wrapped method's samples are remapped (:mod:`crowdgp.models.recalibration`) so that their
+highest-density levels follow the distribution that the truth's levels had in the scene's
+recent past. The past is what the crowd object already holds (observed positions up to ``t``):
+
+- **windows** (:func:`past_windows`): every agent of the crowd (predicted or gone) and every
+  observed position ``z_j`` of it that has a later observed position in the same contiguous run;
+  the window's history is the run up to ``z_j`` (the motion prior's input, in ``z_j``'s heading
+  frame, :func:`crowdgp.inference.residual_motion_fit.frame_of_history`), its future the run's
+  next ``H`` positions, all at or before ``t``;
+- **levels** (:func:`past_levels`): at each step ``k`` the level of the observed ``z_{j+k}`` under
+  the motion prior's closed-form predictive (its MAP, the same reference the remap uses);
+- **recency**: a level enters step ``k``'s map when its truth ``z_{j+k}`` was observed in the
+  last ``lookback`` steps (``t - lookback < j + k <= t``); every window of the crowd counts once.
+
+Nothing after ``t`` is read: the errors are those of windows whose truth was already seen. The
+point prediction is the wrapped method's, so ADE / FDE are unchanged; only the spread moves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpy.typing import NDArray
+
+from crowdgp.config import Config
+from crowdgp.inference.crowd import Crowd
+from crowdgp.inference.predictors import Prediction, register
+from crowdgp.inference.residual_motion_fit import MotionWindows, frame_of_history
+from crowdgp.inference.residual_rollout import motion_features
+from crowdgp.models.features import Split
+from crowdgp.models.recalibration import calibration_cdfs, gaussian_level, recalibrate
+from crowdgp.models.residual_model import ResidualOptions
+from crowdgp.models.residual_motion import MotionParams, window_moments
+from crowdgp.scene import Scene
+
+
+@dataclass(frozen=True)
+class RecalibrationOptions:
+    """Settings of the online recalibration (defaults chosen on the training folds,
+    :mod:`crowdgp.analysis.ablation`).
+
+    Attributes:
+        prior_count: ``n0``, pseudo-windows of the prior map (the Dirichlet process's
+            concentration, :func:`crowdgp.models.recalibration.calibration_cdf`).
+        lookback: steps back from ``t`` within which a window's truth must have been observed.
+        chain: each step's prior is the previous step's map (else "calibrated" at every step,
+            :func:`crowdgp.models.recalibration.calibration_cdfs`).
+        min_history: a window counts only when its history holds at least this many observed
+            positions (the filter reads at most ``ResidualOptions.history_steps``): the early
+            windows of a track have a wide velocity prior, unlike the predictions made later.
+    """
+
+    prior_count: float = 10.0
+    lookback: int = 200
+    chain: bool = False
+    min_history: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.prior_count > 0:
+            raise ValueError(f"prior_count must be > 0, got {self.prior_count!r}")
+        if int(self.lookback) != self.lookback or self.lookback < 1:
+            raise ValueError(f"lookback must be an integer >= 1, got {self.lookback!r}")
+        if int(self.min_history) != self.min_history or self.min_history < 2:
+            raise ValueError(f"min_history must be an integer >= 2, got {self.min_history!r}")
+
+
+def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` of the contiguous ``True`` runs of ``observed (T,)``."""
+    edges = np.diff(np.concatenate([[0], observed.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def past_windows(crowd: Crowd, opts: ResidualOptions, horizon: int,
+                 lookback: int) -> tuple[MotionWindows, NDArray[np.int64]]:
+    """The crowd's windows with a truth observed in the last ``lookback`` steps (module docstring).
+
+    Returns ``(windows, end)``: :class:`~crowdgp.inference.residual_motion_fit.MotionWindows` (px,
+    each in its own heading frame; ``ped_ids`` the agents' ids, ``-1`` for the crowd's others)
+    and ``end (W,)``, the history column of each window's last observed position ``z_j``.
+    """
+    t_last = crowd.history_px.shape[1] - 1
+    tracks = [(int(a), crowd.history_px[i], crowd.observed[i]) for i, a in enumerate(crowd.agent_ids)]
+    tracks += [(-1, crowd.others_px[i], crowd.others_observed[i]) for i in range(len(crowd.others_px))]
+    out = {k: [] for k in MotionWindows._fields}
+    ends = []
+    for pid, pos, obs in tracks:
+        for a, b in _runs(obs):
+            for j in range(max(a + 1, t_last - lookback - horizon + 1), b - 1):
+                h, n, hist, mask, speed = frame_of_history(pos[a : j + 1], opts.history_steps,
+                                                           opts.velocity_window, opts.heading_frame)
+                fut = pos[j + 1 : min(b, j + 1 + horizon)] - pos[j]
+                future = np.zeros((horizon, 2))
+                fmask = np.zeros(horizon, bool)
+                future[: len(fut)] = np.stack([fut @ h, fut @ n], -1)
+                fmask[: len(fut)] = True
+                for key, val in zip(MotionWindows._fields, (hist, mask, speed, future, fmask, pid)):
+                    out[key].append(val)
+                ends.append(j)
+    if not ends:
+        empty = MotionWindows(np.zeros((0, opts.history_steps, 2)), np.zeros((0, opts.history_steps), bool),
+                              np.zeros(0), np.zeros((0, horizon, 2)), np.zeros((0, horizon), bool),
+                              np.zeros(0, np.int64))
+        return empty, np.zeros(0, np.int64)
+    return MotionWindows(*(np.asarray(out[k]) for k in MotionWindows._fields)), np.asarray(ends)
+
+
+@jax.jit
+def _window_levels(params: MotionParams, hist, hist_mask, speed, future) -> jax.Array:
+    """``(W, H)`` levels of each window's future under its closed-form predictive."""
+
+    def one(h, m, s, f):
+        mu, var = window_moments(params, h, m, s, f.shape[0])
+        return gaussian_level(jnp.sum((f - mu) ** 2 / var, axis=-1))
+
+    return jax.vmap(one)(hist, hist_mask, speed, future)
+
+
+def _bucket(n: int) -> int:
+    """Padded window count: the next power of two, at least 64 (few compiled shapes)."""
+    return max(64, 1 << max(n - 1, 0).bit_length())
+
+
+def past_levels(params: MotionParams, crowd: Crowd, opts: ResidualOptions, horizon: int,
+                lookback: int, min_history: int = 2) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``(levels, weights)``, each ``(H, W)``: step ``k``'s past levels and their 0/1 weights
+    (observed truth within the lookback, at least ``min_history`` observed history positions;
+    module docstring)."""
+    w, end = past_windows(crowd, opts, horizon, lookback)
+    n, size = len(end), _bucket(len(end))
+    hist = np.zeros((size,) + w.hist.shape[1:])
+    mask = np.zeros((size, opts.history_steps), bool)
+    mask[:, -2:] = True  # padding: two observations at rest (a proper filtered state)
+    speed = np.zeros(size)
+    future = np.zeros((size, horizon, 2))
+    hist[:n], mask[:n], speed[:n], future[:n] = w.hist, w.hist_mask, w.speed, w.future
+    levels = np.asarray(_window_levels(params, hist, mask, speed, future))[:n]
+    t_last = crowd.history_px.shape[1] - 1
+    truth_col = end[:, None] + np.arange(1, horizon + 1)[None]
+    full = w.hist_mask.sum(axis=1) >= min(min_history, opts.history_steps)
+    weights = w.future_mask & (truth_col > t_last - lookback) & full[:, None]
+    lv = np.full((horizon, size), 0.5)
+    wt = np.zeros((horizon, size))
+    lv[:, :n], wt[:, :n] = levels.T, weights.T
+    return lv, wt
+
+
+class RecalibratedPredictor:
+    """A crowdgp predictor whose samples are recalibrated online (module docstring).
+
+    Args:
+        base: the wrapped :class:`~crowdgp.inference.residual_predictor.ResidualPredictor`
+            (its ``motion`` MAP is the reference predictive).
+        options: :class:`RecalibrationOptions`. name: the method's name.
+    """
+
+    horizon_independent = True  # the base is, and each step's map depends only on the past
+
+    def __init__(self, base, options: RecalibrationOptions | None = None, *, name: str):
+        if base.motion is None or not base.opts.motion:
+            raise ValueError("RecalibratedPredictor: the base needs the motion prior (opts.motion)")
+        self.base = base
+        self.options = RecalibrationOptions() if options is None else options
+        self.name = name
+
+    def predict(self, crowd: Crowd, horizon: int, key) -> Prediction:
+        pred = self.base.predict(crowd, horizon, key)
+        params, opts = self.base.motion.params, self.base.opts
+        levels, weights = past_levels(params, crowd, opts, horizon, self.options.lookback,
+                                      self.options.min_history)
+        mf = motion_features(crowd, opts, crowd.num_agents)
+        _, var = jax.vmap(lambda h, m, s: window_moments(params, h, m, s, horizon))(
+            mf.hist, mf.hist_mask, mf.speed)  # (N, H, 2)
+        axes = np.stack([mf.h0, mf.n0], axis=1)  # (N, 2, 2)
+        cdfs = calibration_cdfs(levels, weights, self.options.prior_count, self.options.chain)
+        samples = recalibrate(pred.samples_px, axes, var, cdfs)
+        return Prediction(pred.mean_px, np.asarray(samples), pred.goal_posterior)
+
+
+@register("crowdgp_cal")
+def build_cal(scene: Scene, split: Split, config: Config, *, options: RecalibrationOptions | None = None,
+              **kw) -> RecalibratedPredictor:
+    """``crowdgp`` (MAP) with online recalibration."""
+    from crowdgp.inference.residual_predictor import build
+
+    return RecalibratedPredictor(build(scene, split, config, **kw), options, name="crowdgp_cal")
+
+
+@register("crowdgp_nuts_cal")
+def build_nuts_cal(scene: Scene, split: Split, config: Config, *,
+                   options: RecalibrationOptions | None = None, **kw) -> RecalibratedPredictor:
+    """``crowdgp_nuts`` (the motion prior's posterior predictive) with online recalibration."""
+    from crowdgp.inference.residual_predictor import build_nuts
+
+    return RecalibratedPredictor(build_nuts(scene, split, config, **kw), options,
+                                 name="crowdgp_nuts_cal")
