@@ -26,9 +26,11 @@ from typing import NamedTuple
 import numpy as np
 
 #: methods whose Monte Carlo samples are kept and scored (``samples.nc``)
-SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp", "crowdgp_nuts")
+SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp", "crowdgp_nuts", "crowdgp_cal", "crowdgp_nuts_cal")
+#: methods that read the motion prior's NUTS posterior (``motion_posterior.nc``)
+MOTION_POSTERIOR_METHODS = ("crowdgp_nuts", "crowdgp_nuts_cal")
 #: the order in which a pool starts methods: the slowest first, so the last to finish is short
-COST_ORDER = ("crowdgp_nuts", "crowdgp", "ours_nuts", "igp", "ours", "ours_frozen", "social_force", "constant_velocity")
+COST_ORDER = ("crowdgp_nuts_cal", "crowdgp_nuts", "crowdgp_cal", "crowdgp", "ours_nuts", "igp", "ours", "ours_frozen", "social_force", "constant_velocity")
 
 
 class MethodJob(NamedTuple):
@@ -40,9 +42,9 @@ class MethodJob(NamedTuple):
         config_json: :meth:`Config.to_json`. protocols: the protocols to evaluate.
         scenarios: the ``paper`` scenarios (empty without that protocol).
         extra: stage-key inputs beyond the run's (the posterior's SHA-256 for ``ours_nuts``, the
-            motion posterior's for ``crowdgp_nuts``).
+            motion posterior's for ``crowdgp_nuts`` and ``crowdgp_nuts_cal``).
         posterior: ``posterior.nc`` for ``ours_nuts``, ``motion_posterior.nc`` for
-            ``crowdgp_nuts``, else ``None``.
+            ``crowdgp_nuts`` and ``crowdgp_nuts_cal``, else ``None``.
         resume: reuse a finished stage whose key is unchanged. progress: tqdm bars.
     """
 
@@ -117,7 +119,7 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
 
             fit = load_model(out / "model.nc").fit
         motion_tree = None
-        if name == "crowdgp_nuts":
+        if name in MOTION_POSTERIOR_METHODS:
             from crowdgp.inference.residual_motion_nuts import load_motion_posterior
 
             motion_tree = load_motion_posterior(job.posterior)

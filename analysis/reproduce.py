@@ -22,7 +22,7 @@ from crowdgp.config import Config
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene
 
-DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force", "crowdgp")
+DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force", "crowdgp", "crowdgp_cal")
 
 
 class Stages:
@@ -54,11 +54,14 @@ def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence
     """Predictors of ``methods`` (registry names). ``ours*`` get the MAP ``fit``; ``ours_nuts``
     also the NUTS ``posterior`` (a ``DataTree``; required for it), ``crowdgp_nuts`` the
     ``motion_posterior`` (a ``DataTree`` or file of
-    :func:`crowdgp.inference.residual_motion_nuts.save_motion_posterior`; required for it)."""
+    :func:`crowdgp.inference.residual_motion_nuts.save_motion_posterior`; required for it and for
+    ``crowdgp_nuts_cal``)."""
+    from crowdgp.analysis.method_jobs import MOTION_POSTERIOR_METHODS
     import crowdgp.inference.baseline_predictors  # noqa: F401  (registers the baselines)
     import crowdgp.inference.igp_predictor  # noqa: F401
     import crowdgp.inference.nuts_fit  # noqa: F401
     import crowdgp.inference.ours_predictor  # noqa: F401
+    import crowdgp.inference.recalibrated_predictor  # noqa: F401
     import crowdgp.inference.residual_predictor  # noqa: F401
     from crowdgp.inference.predictors import REGISTRY
 
@@ -71,9 +74,9 @@ def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence
             if posterior is None:
                 raise ValueError("method 'ours_nuts' needs a NUTS posterior (reproduce --inference nuts)")
             out.append(factory(scene, split, config, posterior=posterior))
-        elif name == "crowdgp_nuts":
+        elif name in MOTION_POSTERIOR_METHODS:
             if motion_posterior is None:
-                raise ValueError("method 'crowdgp_nuts' needs a motion posterior (reproduce --inference nuts)")
+                raise ValueError(f"method {name!r} needs a motion posterior (reproduce --inference nuts)")
             out.append(factory(scene, split, config, motion_posterior=motion_posterior))
         elif name.startswith("ours"):
             out.append(factory(scene, split, config, fit=fit))
@@ -263,7 +266,8 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     Args:
         inference: ``"map"`` (the paper) or ``"nuts"``: also sample the hyperparameter posterior
             (or read ``posterior``), write its diagnostics and evaluate ``ours_nuts`` beside ``ours``
-            (when ``ours`` is among ``methods``), and ``crowdgp_nuts`` beside ``crowdgp``.
+            (when ``ours`` is among ``methods``), ``crowdgp_nuts`` beside ``crowdgp`` and
+            ``crowdgp_nuts_cal`` beside ``crowdgp_cal``.
         posterior: a posterior file from ``crowdgp fit --inference nuts`` to use instead of sampling.
         motion_posterior: with ``inference="nuts"``, ``crowdgp_nuts`` is evaluated beside
             ``crowdgp``; its motion-prior posterior is sampled (:func:`_motion_nuts_stage`) unless
@@ -274,7 +278,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     """
     from crowdgp import compile_cache
     from crowdgp.analysis.evaluate import concat_predictions, concat_rows
-    from crowdgp.analysis.method_jobs import MethodJob, concat_scores, run_methods
+    from crowdgp.analysis.method_jobs import MOTION_POSTERIOR_METHODS, MethodJob, concat_scores, run_methods
     from crowdgp.analysis.findings import findings
     from crowdgp.analysis.samples import (
         merge_samples, plot_reliability, read_samples, sample_metrics_markdown, sample_table_rows, write_samples,
@@ -295,6 +299,8 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         methods.append("ours_nuts")
     if inference == "nuts" and "crowdgp" in methods and "crowdgp_nuts" not in methods:
         methods.append("crowdgp_nuts")
+    if inference == "nuts" and "crowdgp_cal" in methods and "crowdgp_nuts_cal" not in methods:
+        methods.append("crowdgp_nuts_cal")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(quiet=not progress)
@@ -320,11 +326,11 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         prepare = None
         tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fitted["fit"], posterior, progress, jobs)
     motion_info = None
-    if "crowdgp_nuts" in methods:
+    if any(m in methods for m in MOTION_POSTERIOR_METHODS):
         motion_info = _motion_nuts_stage(scene, config, out, cache, stages, motion_posterior, progress)
     extra = {"ours_nuts": ({"posterior": nuts_info["posterior_sha256"]} if nuts_info else {}, "posterior.nc"),
-             "crowdgp_nuts": ({"motion_posterior": motion_info["motion_posterior_sha256"]} if motion_info
-                              else {}, "motion_posterior.nc")}
+             **{m: ({"motion_posterior": motion_info["motion_posterior_sha256"]} if motion_info else {},
+                    "motion_posterior.nc") for m in MOTION_POSTERIOR_METHODS}}
 
     method_jobs = [
         MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(), tuple(protocols),

@@ -305,7 +305,8 @@ def merge_samples(parts: list[xr.Dataset]) -> xr.Dataset:
 
 def sample_metrics_markdown(rows: list) -> str:
     """The MAP vs full-Bayes section of ``table.md``: a table per protocol, metric x horizon."""
-    lines = ["## Predictive distributions (MAP `ours` and `crowdgp` vs full Bayes `ours_nuts` and `crowdgp_nuts` where run)", "",
+    lines = [("## Predictive distributions (MAP `ours`, `crowdgp` vs full Bayes `ours_nuts`, `crowdgp_nuts` where "
+              "run; `_cal`: recalibrated online from the scene's recent errors)"), "",
              "Scores of the S Monte Carlo samples (metres; `samples.nc` holds every sample scored): KDE NLL "
              "of the truth in nats (log-density clipped at -20, mean over steps <= H), best-of-20 ADE/FDE, "
              "coverage of the 50% / 90% highest-density regions at step H (nominal 0.50 / 0.90), energy score "

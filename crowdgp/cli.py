@@ -233,7 +233,8 @@ def _reproduce_args(p):
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--inference", choices=("map", "nuts"), default="map",
                    help="nuts: also sample the hyperparameter posterior and evaluate ours_nuts beside ours, "
-                        "and crowdgp_nuts (the motion prior's posterior) beside crowdgp")
+                        "crowdgp_nuts (the motion prior's posterior) beside crowdgp and crowdgp_nuts_cal "
+                        "beside crowdgp_cal")
     p.add_argument("--posterior", metavar="FILE", help="posterior file from `crowdgp fit --inference nuts` "
                                                       "(with --inference nuts: use it instead of sampling)")
     p.add_argument("--motion-posterior", metavar="FILE",

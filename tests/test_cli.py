@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 import xarray as xr
+from crowdgp.analysis.evaluate import read_predictions
 from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file, table_from_outputs
 from crowdgp.inference import training
 
@@ -341,7 +342,7 @@ def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitt
     from crowdgp.inference.residual_motion_nuts import load_motion_posterior
 
     out_dir = work / "tmp" / "rn"
-    base = ["reproduce", *TINY, "--data", eth_dir, "--methods", "crowdgp", "constant_velocity",
+    base = ["reproduce", *TINY, "--data", eth_dir, "--methods", "crowdgp", "crowdgp_cal", "constant_velocity",
             "--inference", "nuts", "--no-progress", "--jobs", "1", "--protocols", "full"]
     rc, _, err = run_cli([*base, "--out", out_dir])
     assert rc == 0, err
@@ -354,18 +355,26 @@ def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitt
     assert summary[0].split(",")[:3] == ["", "mean", "sd"] and any(r.startswith("pool,") for r in summary)
     assert "Likelihood power w" in (out_dir / "motion_posterior_summary.md").read_text()
     run = json.loads((out_dir / "run.json").read_text())
-    assert run["methods"] == ["crowdgp", "constant_velocity", "crowdgp_nuts"]
+    assert run["methods"] == ["crowdgp", "crowdgp_cal", "constant_velocity", "crowdgp_nuts", "crowdgp_nuts_cal"]
     assert run["motion_nuts"]["divergences"] >= 0 and "nuts" not in run
     table = read_table_csv(out_dir / "table.csv")
     rows = {(r.method, r.metric) for r in table}
     assert {("crowdgp_nuts", "ade"), ("crowdgp_nuts", "coverage_90"), ("crowdgp_nuts", "nll")} <= rows
+    assert {("crowdgp_nuts_cal", "coverage_90"), ("crowdgp_cal", "coverage_50")} <= rows
+    pred = read_predictions(out_dir / "predictions.csv.gz")
+    for m in ("crowdgp_cal", "crowdgp_nuts_cal"):
+        assert (pred["method"] == m).any()
     assert "motion nuts" in run["stage_seconds"]
 
+    # given the file, a run of the recalibrated methods alone predicts what the first run did
     again = work / "tmp" / "rn2"
-    rc, _, err = run_cli([*base, "--out", again, "--motion-posterior", out_dir / "motion_posterior.nc"])
+    fewer = [a for a in base if a != "crowdgp"]
+    rc, _, err = run_cli([*fewer, "--out", again, "--motion-posterior", out_dir / "motion_posterior.nc"])
     assert rc == 0, err
     assert (again / "motion_posterior.nc").read_bytes() == (out_dir / "motion_posterior.nc").read_bytes()
-    assert (again / "table.csv").read_text() == (out_dir / "table.csv").read_text()
+    first = {r for r in (out_dir / "table.csv").read_text().splitlines() if ",crowdgp_" in r and "_cal," in r}
+    second = {r for r in (again / "table.csv").read_text().splitlines() if ",crowdgp_" in r and "_cal," in r}
+    assert first and first == second
     rc, _, err = run_cli([*base[:-2], "--inference", "map", "--out", again,
                           "--motion-posterior", out_dir / "motion_posterior.nc"])
     assert rc == 2 and "needs inference='nuts'" in err
