@@ -12,7 +12,10 @@ pedestrian-cluster bootstrap interval (:func:`crowdgp.analysis.metrics.paired_bo
 Calibration (:func:`gaussian_hdr_inside`): at each step the samples' mean and covariance define a
 Gaussian; the truth lies in its ``p`` highest-density region when its squared Mahalanobis distance
 is at most ``-2 log(1 - p)`` (the chi-square(2) quantile). Coverage at ``H`` is the fraction of
-predictions whose truth at step ``H`` (or at the track's last scored step) is inside.
+predictions whose truth at step ``H`` (or at the track's last scored step) is inside. The
+``kde50`` / ``kde90`` columns are ``table.csv``'s coverage instead (the truth's level under the
+samples' Gaussian KDE, :mod:`crowdgp.analysis.sample_metrics`): the two agree for Gaussian-shaped
+samples and differ for the recalibrated ones, whose radii no longer are.
 
 Final test (:func:`final_test`): :func:`crowdgp.analysis.evaluate.evaluate` with ``crowdgp`` and
 ``constant_velocity`` on both protocols, once; the crowdgp predictor is wrapped to keep its
@@ -122,6 +125,7 @@ from crowdgp.config import Config
 from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.predictors import Prediction
+from crowdgp.inference.recalibrated_predictor import RecalibratedPredictor, RecalibrationOptions
 from crowdgp.inference.residual_fit import fit_on
 from crowdgp.inference.residual_predictor import ResidualPredictor, build, fit_motion_on
 from crowdgp.models.features import train_split
@@ -144,6 +148,32 @@ class FullBayes(NamedTuple):
 
     opts: ResidualOptions
     adjustment: str = "magnitude"
+
+
+class Recalibrated(NamedTuple):
+    """A fold variant whose samples are recalibrated online
+    (:class:`crowdgp.inference.recalibrated_predictor.RecalibratedPredictor`) around the predictions
+    of ``base``; variants with the same ``base`` share its rollouts (same PRNG keys)."""
+
+    base: ResidualOptions | FullBayes
+    options: RecalibrationOptions
+
+
+class _Memo:
+    """A predictor whose predictions are kept by (frame, robot, horizon), for the recalibrated
+    variants of one base (their keys are those of one method name, so the rollouts coincide)."""
+
+    horizon_independent = True
+
+    def __init__(self, inner):
+        self.inner, self.name, self.calls = inner, inner.name, {}
+        self.motion, self.opts = inner.motion, inner.opts
+
+    def predict(self, crowd, horizon, key):
+        at = (crowd.frame, crowd.robot, horizon)
+        if at not in self.calls:
+            self.calls[at] = self.inner.predict(crowd, horizon, key)
+        return self.calls[at]
 
 
 class Fold(NamedTuple):
@@ -177,9 +207,20 @@ def gaussian_hdr_inside(samples: NDArray, truth: NDArray, levels=LEVELS) -> NDAr
     return m2[:, None] <= -2.0 * np.log1p(-np.asarray(levels))[None, :]
 
 
+def kde_hdr_inside(samples: NDArray, truth: NDArray, levels=LEVELS) -> NDArray[np.bool_]:
+    """``samples (S, K, 2)``, ``truth (K, 2)`` -> ``(K, L)``: truth inside each level's HDR of the
+    samples' Gaussian KDE (:class:`crowdgp.analysis.sample_metrics.StepScores`, as ``table.csv``)."""
+    from crowdgp.analysis.sample_metrics import StepScores
+
+    k = truth.shape[0]
+    q = StepScores(np.swapaxes(samples, 0, 1)[:, :, None], truth[:, None], np.ones(k, np.int64)).hdr_level[:, 0]
+    return q[:, None] <= np.asarray(levels)[None, :]
+
+
 class FoldScores(NamedTuple):
     """Per (pedestrian, t0, H): ``ped``, ``t0``, ``horizon``, ``ade``/``fde`` px of the method and
     of constant velocity (``cv_ade``/``cv_fde``), ``inside (n, L)`` HDR flags at the last step,
+    ``kde_inside (n, L)`` the same from the samples' KDE (``table.csv``'s coverage),
     ``collide``/``cv_collide``: the predicted path meets another held-out agent's predicted path
     of the same ``t0`` within ``config.collision_radius_m`` in its first ``H`` scored steps
     (:func:`crowdgp.analysis.metrics.collision_flags`, metres, as ``table.csv``'s rate)."""
@@ -192,6 +233,7 @@ class FoldScores(NamedTuple):
     cv_ade: NDArray
     cv_fde: NDArray
     inside: NDArray
+    kde_inside: NDArray
     collide: NDArray
     cv_collide: NDArray
 
@@ -217,14 +259,17 @@ def score_fold(scene: Scene, fold: Fold, predictor, config: Config) -> FoldScore
             aid = crowd.agent_ids[i]
             e = np.linalg.norm(pred.mean_px[: len(truth), i] - truth, axis=1)
             eb = np.linalg.norm(base[: len(truth), i] - truth, axis=1)
-            flags = (gaussian_hdr_inside(pred.samples_px[:, : len(truth), i], truth)
-                     if pred.samples_px is not None else np.zeros((len(truth), len(LEVELS)), bool))
+            if pred.samples_px is not None:
+                flags = gaussian_hdr_inside(pred.samples_px[:, : len(truth), i], truth)
+                kde = kde_hdr_inside(pred.samples_px[:, : len(truth), i], truth)
+            else:
+                flags = kde = np.zeros((len(truth), len(LEVELS)), bool)
             for h in config.horizons:
                 m = min(h, len(truth))
                 rec["ped"].append(int(aid)), rec["t0"].append(t0), rec["horizon"].append(h)
                 rec["ade"].append(e[:m].mean()), rec["fde"].append(e[m - 1])
                 rec["cv_ade"].append(eb[:m].mean()), rec["cv_fde"].append(eb[m - 1])
-                rec["inside"].append(flags[m - 1])
+                rec["inside"].append(flags[m - 1]), rec["kde_inside"].append(kde[m - 1])
                 rec["collide"].append(coll[h][0][j]), rec["cv_collide"].append(coll[h][1][j])
     return FoldScores(*(np.asarray(rec[k]) for k in FoldScores._fields))
 
@@ -283,6 +328,7 @@ def summarise(scores: FoldScores, config: Config, name: str) -> list[dict]:
             row.update({m: a.mean(), "cv_" + m: b.mean(), "d_" + m: a.mean() - b.mean(),
                         "ci_" + m: (ci.low, ci.high)})
         row["cover50"], row["cover90"] = scores.inside[s].mean(0)
+        row["kde50"], row["kde90"] = scores.kde_inside[s].mean(0)
         row["collide"], row["cv_collide"] = scores.collide[s].mean(), scores.cv_collide[s].mean()
         rows.append(row)
     return rows
@@ -307,6 +353,8 @@ def run_ablation(scene: Scene, config: Config,
     rows = []
     for name, opts in variants.items():
         t = time.time()
+        recal = opts.options if isinstance(opts, Recalibrated) else None
+        opts = opts.base if isinstance(opts, Recalibrated) else opts
         full_bayes = isinstance(opts, FullBayes)
         adjustment = opts.adjustment if full_bayes else None
         opts = opts.opts if full_bayes else opts
@@ -338,14 +386,23 @@ def run_ablation(scene: Scene, config: Config,
                                                             adjustment=adjustment)
                         log(f"  motion NUTS fold {k}: {nuts_line(cache[nkey])}")
                     draws = prediction_draws(cache[nkey].tree, config)
+                method = "crowdgp_nuts" if full_bayes else "crowdgp"
+                if recal is not None:
+                    method += "_cal"
                 pred = ResidualPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
-                                         name="crowdgp_nuts" if full_bayes else "crowdgp")
+                                         name=method)
+                if recal is not None:
+                    pkey = ("rollouts", k, method, adjustment, opts)
+                    if pkey not in cache:
+                        cache[pkey] = _Memo(pred)
+                    pred = RecalibratedPredictor(cache[pkey], recal, name=method)
             parts.append(score_fold(scene, fold, pred, config))
         out = summarise(concat_scores(parts), config, name)
         rows += out
         log(f"{name}: {time.time() - t:.0f}s " + " ".join(
             f"H{r['H']}:{r['ade']:.2f}/{r['cv_ade']:.2f}[{r['ci_ade'][0]:+.2f},{r['ci_ade'][1]:+.2f}]"
             f"F[{r['ci_fde'][0]:+.2f},{r['ci_fde'][1]:+.2f}]c{r['cover50']:.2f},{r['cover90']:.2f}"
+            f"k{r['kde50']:.2f},{r['kde90']:.2f}"
             f"x{r['collide']:.3f}/{r['cv_collide']:.3f}" for r in out))
     return rows
 
@@ -366,13 +423,15 @@ def nuts_line(post) -> str:
 def markdown(rows: list[dict], title: str) -> str:
     """A markdown table of :func:`summarise` rows."""
     lines = [f"### {title}", "", "| variant | H | ADE | CV ADE | diff [95% CI] | FDE | CV FDE | "
-             "diff [95% CI] | cov50 | cov90 | collide | CV collide |", "|" + "---|" * 12]
+             "diff [95% CI] | cov50 | cov90 | KDE cov50 | KDE cov90 | collide | CV collide |",
+             "|" + "---|" * 14]
     for r in rows:
         lines.append(
             f"| {r['variant']} | {r['H']} | {r['ade']:.2f} | {r['cv_ade']:.2f} | {r['d_ade']:+.2f} "
             f"[{r['ci_ade'][0]:+.2f}, {r['ci_ade'][1]:+.2f}] | {r['fde']:.2f} | {r['cv_fde']:.2f} | "
             f"{r['d_fde']:+.2f} [{r['ci_fde'][0]:+.2f}, {r['ci_fde'][1]:+.2f}] | "
-            f"{r['cover50']:.2f} | {r['cover90']:.2f} | {r['collide']:.3f} | {r['cv_collide']:.3f} |")
+            f"{r['cover50']:.2f} | {r['cover90']:.2f} | {r['kde50']:.2f} | {r['kde90']:.2f} | "
+            f"{r['collide']:.3f} | {r['cv_collide']:.3f} |")
     return "\n".join(lines)
 
 
@@ -529,8 +588,8 @@ def _coverage(scene: Scene, calls: dict, protocol: str, config: Config) -> dict:
 
 
 FOLD_COLUMNS = ("variant", "H", "n", "ade", "cv_ade", "d_ade", "ci_ade_low", "ci_ade_high", "fde",
-                "cv_fde", "d_fde", "ci_fde_low", "ci_fde_high", "cover50", "cover90", "collide",
-                "cv_collide")
+                "cv_fde", "d_fde", "ci_fde_low", "ci_fde_high", "cover50", "cover90", "kde50", "kde90",
+                "collide", "cv_collide")
 
 
 def fold_csv(rows: list[dict]) -> str:
@@ -606,6 +665,18 @@ DEFAULT_VARIANTS = {
     "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),
     "crowdgp default + full Bayes (NUTS motion prior)": FullBayes(ResidualOptions()),
     "crowdgp default + full Bayes (curvature-adjusted)": FullBayes(ResidualOptions(), "curvature"),
+    **{f"crowdgp default + recalibration n0={n0:g}{'' if chain else ' unchained'}":
+       Recalibrated(ResidualOptions(), RecalibrationOptions(n0, chain=chain))
+       for n0 in (3, 10, 30, 100) for chain in (True, False)},
+    "crowdgp default + recalibration n0=10 lookback=20 (chained)":
+        Recalibrated(ResidualOptions(), RecalibrationOptions(10, 20, chain=True)),
+    **{f"crowdgp default + recalibration n0={n0:g} full history{'' if chain else ' unchained'}":
+       Recalibrated(ResidualOptions(), RecalibrationOptions(n0, chain=chain, min_history=8))
+       for n0 in (3, 10, 30) for chain in (True, False)},
+    "motion prior only + recalibration (default: n0=10 unchained)":
+        Recalibrated(ResidualOptions(gp_gain=0.0), RecalibrationOptions()),
+    "full Bayes + recalibration (default: n0=10 unchained)":
+        Recalibrated(FullBayes(ResidualOptions()), RecalibrationOptions()),
 }
 
 
