@@ -21,6 +21,7 @@ point prediction is the wrapped method's, so ADE / FDE are unchanged; only the s
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -30,11 +31,11 @@ from numpy.typing import NDArray
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.predictors import Prediction, register
-from crowdgp.inference.residual_motion_fit import MotionWindows, frame_of_history
+from crowdgp.inference.residual_motion_fit import MotionWindows
 from crowdgp.inference.residual_rollout import motion_features
 from crowdgp.models.features import Split
 from crowdgp.models.recalibration import calibration_cdfs, gaussian_level, recalibrate
-from crowdgp.models.residual_model import ResidualOptions
+from crowdgp.models.residual_model import MIN_SPEED, ResidualOptions
 from crowdgp.models.residual_motion import MotionParams, window_moments
 from crowdgp.scene import Scene
 
@@ -75,6 +76,37 @@ def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
+def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: ResidualOptions,
+                horizon: int) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """The windows of one observed run ``z (m, 2)`` px ending at the positions ``ends (W,)``
+    (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.inference.residual_motion_fit.frame_of_history`
+    gives for ``z[: e + 1]`` and the next ``horizon`` positions of the run, for every ``e`` at once.
+
+    Returns ``hist (W, L, 2)``, ``hist_mask (W, L)``, ``speed (W,)``, ``future (W, H, 2)``,
+    ``future_mask (W, H)`` (heading frame of each window, relative to ``z_e``; zeros where masked).
+    """
+    L, K = opts.history_steps, opts.velocity_window
+    e = np.asarray(ends, np.int64)
+    k = np.minimum(K, e)
+    u = (z[e] - z[e - k]) / k[:, None]
+    speed = np.hypot(u[:, 0], u[:, 1])
+    moving = (speed > MIN_SPEED) & opts.heading_frame
+    h = np.where(moving[:, None], u / np.where(moving, speed, 1.0)[:, None], [1.0, 0.0])
+    n = np.stack([-h[:, 1], h[:, 0]], -1)
+
+    def frame(idx, valid):  # positions z[idx] relative to z_e in (along, lateral), zero where not valid
+        rel = z[np.clip(idx, 0, len(z) - 1)] - z[e][:, None]
+        out = np.stack([rel[..., 0] * h[:, None, 0] + rel[..., 1] * h[:, None, 1],
+                        rel[..., 0] * n[:, None, 0] + rel[..., 1] * n[:, None, 1]], -1)
+        return np.where(valid[..., None], out, 0.0)
+
+    hist_idx = e[:, None] + np.arange(-L + 1, 1)[None]
+    hist_mask = hist_idx >= 0
+    fut_idx = e[:, None] + np.arange(1, horizon + 1)[None]
+    future_mask = fut_idx <= len(z) - 1
+    return frame(hist_idx, hist_mask), hist_mask, speed, frame(fut_idx, future_mask), future_mask
+
+
 def past_windows(crowd: Crowd, opts: ResidualOptions, horizon: int,
                  lookback: int) -> tuple[MotionWindows, NDArray[np.int64]]:
     """The crowd's windows with a truth observed in the last ``lookback`` steps (module docstring).
@@ -86,27 +118,21 @@ def past_windows(crowd: Crowd, opts: ResidualOptions, horizon: int,
     t_last = crowd.history_px.shape[1] - 1
     tracks = [(int(a), crowd.history_px[i], crowd.observed[i]) for i, a in enumerate(crowd.agent_ids)]
     tracks += [(-1, crowd.others_px[i], crowd.others_observed[i]) for i in range(len(crowd.others_px))]
-    out = {k: [] for k in MotionWindows._fields}
-    ends = []
+    parts, ends, ids = [], [], []
     for pid, pos, obs in tracks:
         for a, b in _runs(obs):
-            for j in range(max(a + 1, t_last - lookback - horizon + 1), b - 1):
-                h, n, hist, mask, speed = frame_of_history(pos[a : j + 1], opts.history_steps,
-                                                           opts.velocity_window, opts.heading_frame)
-                fut = pos[j + 1 : min(b, j + 1 + horizon)] - pos[j]
-                future = np.zeros((horizon, 2))
-                fmask = np.zeros(horizon, bool)
-                future[: len(fut)] = np.stack([fut @ h, fut @ n], -1)
-                fmask[: len(fut)] = True
-                for key, val in zip(MotionWindows._fields, (hist, mask, speed, future, fmask, pid)):
-                    out[key].append(val)
+            j = np.arange(max(a + 1, t_last - lookback - horizon + 1), b - 1)
+            if j.size:
+                parts.append(run_windows(pos[a:b], j - a, opts, horizon))
                 ends.append(j)
+                ids.append(np.full(j.size, pid))
     if not ends:
         empty = MotionWindows(np.zeros((0, opts.history_steps, 2)), np.zeros((0, opts.history_steps), bool),
                               np.zeros(0), np.zeros((0, horizon, 2)), np.zeros((0, horizon), bool),
                               np.zeros(0, np.int64))
         return empty, np.zeros(0, np.int64)
-    return MotionWindows(*(np.asarray(out[k]) for k in MotionWindows._fields)), np.asarray(ends)
+    cols = [np.concatenate(c) for c in zip(*parts)]
+    return MotionWindows(*cols, np.concatenate(ids)), np.concatenate(ends)
 
 
 @jax.jit
@@ -120,9 +146,15 @@ def _window_levels(params: MotionParams, hist, hist_mask, speed, future) -> jax.
     return jax.vmap(one)(hist, hist_mask, speed, future)
 
 
-def _bucket(n: int) -> int:
-    """Padded window count: the next power of two, at least 64 (few compiled shapes)."""
-    return max(64, 1 << max(n - 1, 0).bit_length())
+def _bucket(n: int, least: int = 64) -> int:
+    """Padded count: the next power of two, at least ``least`` (few compiled shapes)."""
+    return max(least, 1 << max(n - 1, 0).bit_length())
+
+
+@partial(jax.jit, static_argnums=4)
+def _reference_variances(params: MotionParams, hist, hist_mask, speed, horizon: int) -> jax.Array:
+    """``(N, H, 2)`` the closed-form predictive variances of the current agents (the reference)."""
+    return jax.vmap(lambda h, m, s: window_moments(params, h, m, s, horizon)[1])(hist, hist_mask, speed)
 
 
 def past_levels(params: MotionParams, crowd: Crowd, opts: ResidualOptions, horizon: int,
@@ -172,13 +204,16 @@ class RecalibratedPredictor:
         params, opts = self.base.motion.params, self.base.opts
         levels, weights = past_levels(params, crowd, opts, horizon, self.options.lookback,
                                       self.options.min_history)
-        mf = motion_features(crowd, opts, crowd.num_agents)
-        _, var = jax.vmap(lambda h, m, s: window_moments(params, h, m, s, horizon))(
-            mf.hist, mf.hist_mask, mf.speed)  # (N, H, 2)
+        n = crowd.num_agents
+        n_pad = _bucket(n, 8)  # padded agents: at rest, all samples at one point (left unchanged)
+        mf = motion_features(crowd, opts, n_pad)
+        var = _reference_variances(params, mf.hist, mf.hist_mask, mf.speed, horizon)  # (N, H, 2)
         axes = np.stack([mf.h0, mf.n0], axis=1)  # (N, 2, 2)
         cdfs = calibration_cdfs(levels, weights, self.options.prior_count, self.options.chain)
-        samples = recalibrate(pred.samples_px, axes, var, cdfs)
-        return Prediction(pred.mean_px, np.asarray(samples), pred.goal_posterior)
+        x = np.zeros(pred.samples_px.shape[:2] + (n_pad, 2))
+        x[:, :, :n] = pred.samples_px
+        samples = np.asarray(recalibrate(x, axes, var, cdfs))[:, :, :n]
+        return Prediction(pred.mean_px, samples, pred.goal_posterior)
 
 
 @register("crowdgp_cal")

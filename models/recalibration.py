@@ -35,6 +35,8 @@ are kept, so the point prediction and its ADE / FDE do not move.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -85,6 +87,7 @@ def calibration_cdf(levels: ArrayLike, weights: ArrayLike, prior_count: float,
     return (prior_count * base + mass) / (prior_count + jnp.sum(w))
 
 
+@partial(jax.jit, static_argnames="chain")
 def calibration_cdfs(levels: ArrayLike, weights: ArrayLike, prior_count: float,
                      chain: bool = True) -> Array:
     """One map per horizon step: ``levels``/``weights (H, n)`` -> CDFs ``(H, LEVEL_GRID)``.

@@ -192,7 +192,8 @@ def test_past_windows_are_the_training_windows_of_the_observed_past(wobbly):
     assert len(end) == keep.sum()
     for f in ("hist", "hist_mask", "speed", "future", "future_mask"):
         np.testing.assert_allclose(np.sort(getattr(got, f).reshape(len(end), -1), axis=0),
-                                   np.sort(getattr(ref, f)[keep].reshape(keep.sum(), -1), axis=0))
+                                   np.sort(getattr(ref, f)[keep].reshape(keep.sum(), -1), axis=0),
+                                   rtol=1e-12, atol=1e-12)  # vectorised here, window by window there
     # no truth after t: every observed future step of every window is at or before t's column
     cols = end[:, None] + np.arange(1, 6)[None]
     assert np.all(cols[got.future_mask] <= crowd.history_px.shape[1] - 1)
