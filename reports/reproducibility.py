@@ -128,7 +128,9 @@ print(f"frame {frame}: {len(forecast.agent_ids)} agents; samples {forecast.sampl
 # `reproduce` with `inference="nuts"` and the posterior above evaluates `ours` (MAP) and
 # `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
 # run also evaluates `crowdgp` and its full-Bayes twin `crowdgp_nuts`, whose motion-prior posterior
-# (magnitude-adjusted composite likelihood, ~10 min of NUTS) it samples into `motion_posterior.nc`.
+# (magnitude-adjusted composite likelihood, ~10 min of NUTS) it samples into `motion_posterior.nc`,
+# and `crowdgp_cal` / `crowdgp_nuts_cal`, the same two recalibrated online from the scene's recent
+# errors (only the spread moves; their ADE is that of the method they wrap).
 
 # %%
 from crowdgp.analysis.reproduce import DEFAULT_METHODS, reproduce
