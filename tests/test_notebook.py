@@ -1,5 +1,10 @@
 """The reproducibility notebook (issue 5): jupytext percent source -> ipynb -> executed by nbclient
-on the tiny configuration; every cell runs and the table it builds recomputes from its files."""
+on the tiny configuration; every cell runs and the table it builds recomputes from its files.
+
+The execution takes ~2 min with JAX's compilation cache filled (more from an empty one), a fifth
+of the default suite, so it is ``slow`` (``python -m pytest -m slow tests/test_notebook.py``); the
+default suite checks that the notebook converts and that every code cell compiles and imports
+only what exists."""
 
 from pathlib import Path
 
@@ -8,6 +13,24 @@ import pytest
 NOTEBOOK = Path(__file__).resolve().parent.parent / "reports" / "reproducibility.py"
 
 
+def test_notebook_converts_and_every_cell_compiles():
+    import ast
+    import importlib
+
+    jupytext = pytest.importorskip("jupytext")
+    nb = jupytext.read(NOTEBOOK)
+    cells = [c.source for c in nb.cells if c.cell_type == "code"]
+    assert len(cells) >= 8
+    for k, src in enumerate(cells):
+        tree = ast.parse(src, filename=f"{NOTEBOOK.name} cell {k}")
+        for node in ast.walk(tree):  # every name the notebook imports exists in this checkout
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("crowdgp"):
+                mod = importlib.import_module(node.module)
+                for alias in node.names:
+                    assert hasattr(mod, alias.name), f"cell {k}: {node.module}.{alias.name}"
+
+
+@pytest.mark.slow
 def test_notebook_runs_on_the_tiny_configuration(eth_dir, tmp_path, monkeypatch):
     jupytext = pytest.importorskip("jupytext")
     nbclient = pytest.importorskip("nbclient")
