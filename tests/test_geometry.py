@@ -55,7 +55,11 @@ def test_round_trip_world(h, px):
 @settings(max_examples=100, deadline=None)
 @given(h=homographies(), px=pixels)
 def test_homography_scale_does_not_matter(h, px):
-    np.testing.assert_allclose(pixel_to_world(px, 3.7 * h), pixel_to_world(px, h), rtol=1e-12)
+    world = pixel_to_world(px, h)
+    # relative to the point's size: a coordinate that cancels to ~1e-7 m keeps only ~1e-18 m of
+    # absolute precision (hypothesis found 6.3577511662e-07 against ...64596e-07)
+    np.testing.assert_allclose(pixel_to_world(px, 3.7 * h), world, rtol=1e-12,
+                               atol=1e-12 * np.abs(world).max())
 
 
 def test_row_col_convention_hand_computed():
