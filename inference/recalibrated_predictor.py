@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
+from crowdgp.inference.features import bucket
 from crowdgp.inference.predictors import Prediction, register
 from crowdgp.inference.residual_motion_fit import MotionWindows
 from crowdgp.inference.residual_rollout import motion_features
@@ -146,11 +147,6 @@ def _window_levels(params: MotionParams, hist, hist_mask, speed, future) -> jax.
     return jax.vmap(one)(hist, hist_mask, speed, future)
 
 
-def _bucket(n: int, least: int = 64) -> int:
-    """Padded count: the next power of two, at least ``least`` (few compiled shapes)."""
-    return max(least, 1 << max(n - 1, 0).bit_length())
-
-
 @partial(jax.jit, static_argnums=4)
 def _reference_variances(params: MotionParams, hist, hist_mask, speed, horizon: int) -> jax.Array:
     """``(N, H, 2)`` the closed-form predictive variances of the current agents (the reference)."""
@@ -163,7 +159,7 @@ def past_levels(params: MotionParams, crowd: Crowd, opts: ResidualOptions, horiz
     (observed truth within the lookback, at least ``min_history`` observed history positions;
     module docstring)."""
     w, end = past_windows(crowd, opts, horizon, lookback)
-    n, size = len(end), _bucket(len(end))
+    n, size = len(end), bucket(len(end), 64)
     hist = np.zeros((size,) + w.hist.shape[1:])
     mask = np.zeros((size, opts.history_steps), bool)
     mask[:, -2:] = True  # padding: two observations at rest (a proper filtered state)
@@ -205,7 +201,7 @@ class RecalibratedPredictor:
         levels, weights = past_levels(params, crowd, opts, horizon, self.options.lookback,
                                       self.options.min_history)
         n = crowd.num_agents
-        n_pad = _bucket(n, 8)  # padded agents: at rest, all samples at one point (left unchanged)
+        n_pad = bucket(n, 8)  # padded agents: at rest, all samples at one point (left unchanged)
         mf = motion_features(crowd, opts, n_pad)
         var = _reference_variances(params, mf.hist, mf.hist_mask, mf.speed, horizon)  # (N, H, 2)
         axes = np.stack([mf.h0, mf.n0], axis=1)  # (N, 2, 2)
