@@ -20,10 +20,11 @@ CDF, :func:`gaussian_level`).
 **Calibration map** (:func:`calibration_cdf`). The past levels ``u_i`` at one horizon step,
 with weights ``w_i`` (0: not observed), define the posterior mean of the levels' CDF under a
 Dirichlet-process prior with base ``B`` and concentration ``n0`` (Ferguson 1973):
-``G(p) = (n0 B(p) + sum_i w_i 1[u_i <= p]) / (n0 + sum_i w_i)``. The base of step 1 is the
-uniform ("the reference is calibrated"); the base of step ``k`` is step ``k - 1``'s map
-(:func:`calibration_cdfs`, ``chain``): a crowd's history is short, so long horizons have few past
-windows, and they inherit the map of the steps that were measured.
+``G(p) = (n0 B(p) + sum_i w_i 1[u_i <= p]) / (n0 + sum_i w_i)``. The base is the uniform ("the
+reference is calibrated") at every step, or, with ``chain`` (:func:`calibration_cdfs`), step
+``k - 1``'s map for step ``k``: a crowd's history is short, so long horizons have few past windows
+and would inherit the map of the steps that were measured (off by default: on the training folds
+it over-corrected the long horizons).
 
 **Remap** (:func:`recalibrate_step`). Each sample's level under the reference (centred on the
 samples' mean: the point prediction) is ranked among the ``S`` samples, ``p_s = (rank_s + 1/2) /
