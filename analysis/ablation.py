@@ -22,7 +22,7 @@ Final test (:func:`final_test`): :func:`crowdgp.analysis.evaluate.evaluate` with
 samples for the coverage.
 
 Second attempt (this version; ``reports/beyond/`` holds the tables and CSVs). ``crowdgp`` is now
-the damped-velocity motion prior of :mod:`crowdgp.models.residual_motion` (a Kalman filter over
+the damped-velocity motion prior of :mod:`crowdgp.models.motion_gp.prior` (a Kalman filter over
 the last L = 8 observed positions in the heading frame, preferred velocity + decaying deviation,
 speed-scaled and partially pooled per-agent variances, MAP of the composite marginal predictive
 likelihood), with the heading-frame GP of the first attempt as an optional correction of the
@@ -67,7 +67,7 @@ zero (+0.50): not taken. Every number of every variant:
 The first prototype row (no speed scaling, no pooling, in ``/tmp`` before the CLI existed) was
 fitted from one L-BFGS-B start; fold 0's fits of the later rows sit in a second likelihood mode
 (white lateral velocity jitter, phi ~ 0.01, small lateral observation noise) that the best of
-:data:`crowdgp.inference.residual_motion_fit.STARTS` keeps.
+:data:`crowdgp.inference.motion_gp.prior_fit.STARTS` keeps.
 
 What did not reach the target on the folds: the 50% region is too wide at short horizons (default:
 0.71 at H = 1, 0.63 at H = 2, 0.56 at H = 5 for nominal 0.50; within 5 points from H = 10); the
@@ -125,11 +125,11 @@ from crowdgp.config import Config
 from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.predictors import Prediction
-from crowdgp.inference.recalibrated_predictor import RecalibratedPredictor, RecalibrationOptions
-from crowdgp.inference.residual_fit import fit_on
-from crowdgp.inference.residual_predictor import ResidualPredictor, build, fit_motion_on
+from crowdgp.inference.motion_gp.recalibrated_predictor import RecalibratedPredictor, RecalibrationOptions
+from crowdgp.inference.motion_gp.correction_fit import fit_on
+from crowdgp.inference.motion_gp.predictor import ResidualPredictor, build, fit_motion_on
 from crowdgp.models.features import train_split
-from crowdgp.models.residual_model import ResidualOptions
+from crowdgp.models.motion_gp.correction import ResidualOptions
 from crowdgp.scene import Scene
 
 LEVELS = (0.5, 0.9)
@@ -143,7 +143,7 @@ MOTION_FIELDS = ("velocity_window", "heading_frame", "history_steps", "motion_sp
 
 class FullBayes(NamedTuple):
     """A fold variant whose motion prior is the NUTS posterior of its fold's windows
-    (:func:`crowdgp.inference.residual_predictor.fit_motion_nuts_on`, the config's ``nuts_*``
+    (:func:`crowdgp.inference.motion_gp.predictor.fit_motion_nuts_on`, the config's ``nuts_*``
     settings) instead of their MAP; the GP correction stays at its MAP."""
 
     opts: ResidualOptions
@@ -152,7 +152,7 @@ class FullBayes(NamedTuple):
 
 class Recalibrated(NamedTuple):
     """A fold variant whose samples are recalibrated online
-    (:class:`crowdgp.inference.recalibrated_predictor.RecalibratedPredictor`) around the predictions
+    (:class:`crowdgp.inference.motion_gp.recalibrated_predictor.RecalibratedPredictor`) around the predictions
     of ``base``; variants with the same ``base`` share its rollouts (same PRNG keys)."""
 
     base: ResidualOptions | FullBayes
@@ -339,12 +339,12 @@ def run_ablation(scene: Scene, config: Config,
                  num_folds: int = 2, stride: int = 1, log=print) -> list[dict]:
     """Every variant on every fold; an ``int`` variant is :class:`SmoothedCV` of that window, a
     :class:`FullBayes` one samples its motion prior with NUTS (posterior predictive with the
-    draws of :func:`~crowdgp.inference.residual_motion_nuts.prediction_draws`).
+    draws of :func:`~crowdgp.inference.motion_gp.prior_nuts.prediction_draws`).
 
     Fits are shared between variants that differ only in rollout options (:data:`FIT_FIELDS`).
     """
-    from crowdgp.inference.residual_motion_nuts import prediction_draws
-    from crowdgp.inference.residual_predictor import fit_motion_nuts_on
+    from crowdgp.inference.motion_gp.prior_nuts import prediction_draws
+    from crowdgp.inference.motion_gp.predictor import fit_motion_nuts_on
 
     folds = training_folds(scene, config, num_folds, stride)
     split = train_split(scene, config.num_train)
@@ -408,7 +408,7 @@ def run_ablation(scene: Scene, config: Config,
 
 
 def nuts_line(post) -> str:
-    """One line of a :class:`~crowdgp.inference.residual_motion_nuts.MotionPosterior`'s
+    """One line of a :class:`~crowdgp.inference.motion_gp.prior_nuts.MotionPosterior`'s
     diagnostics: the likelihood's power, the largest R-hat, the smallest bulk ESS, divergences, time."""
     import arviz as az
 

@@ -163,7 +163,7 @@ def bench_nuts(scene, config, *, quick: bool = False, posterior: str | Path | No
     short = dict(num_chains=2, num_warmup=20, num_samples=20) if quick else {}
     ratio = ess_per_second(scene, config, **short)
     if posterior is not None:
-        from crowdgp.posteriorfile import load_posterior
+        from crowdgp.inference.posterior_file import load_posterior
 
         tree = load_posterior(posterior).tree
         source = f"posterior file {posterior}"

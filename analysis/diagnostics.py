@@ -173,7 +173,7 @@ def diagnostics_report(tree: xr.DataTree, out_dir: str | Path = DEFAULT_DIR, *, 
 
     Args:
         tree: the NUTS posterior (:class:`~crowdgp.inference.nuts_fit.NutsFit.posterior` or a file
-            read back with :func:`crowdgp.posteriorfile.load_posterior`).
+            read back with :func:`crowdgp.inference.posterior_file.load_posterior`).
         goal, axis: the GP of the pair and energy plots; default the goal with the most training
             pedestrians (``constant_data.num_peds``), else goal 0.
         ci_prob: HDI probability of the summary.

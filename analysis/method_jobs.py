@@ -115,16 +115,16 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
         rows = read_predictions(rows_path)
     else:
         if fit is None and name.startswith("ours"):
-            from crowdgp.modelfile import load_model
+            from crowdgp.inference.model_file import load_model
 
             fit = load_model(out / "model.nc").fit
         motion_tree = None
         if name in MOTION_POSTERIOR_METHODS:
-            from crowdgp.inference.residual_motion_nuts import load_motion_posterior
+            from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
 
             motion_tree = load_motion_posterior(job.posterior)
         elif tree is None and job.posterior is not None:
-            from crowdgp.posteriorfile import load_posterior
+            from crowdgp.inference.posterior_file import load_posterior
 
             tree = load_posterior(job.posterior).tree
         split = train_split(scene, config.num_train)

@@ -54,15 +54,15 @@ def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence
     """Predictors of ``methods`` (registry names). ``ours*`` get the MAP ``fit``; ``ours_nuts``
     also the NUTS ``posterior`` (a ``DataTree``; required for it), ``crowdgp_nuts`` the
     ``motion_posterior`` (a ``DataTree`` or file of
-    :func:`crowdgp.inference.residual_motion_nuts.save_motion_posterior`; required for it and for
+    :func:`crowdgp.inference.motion_gp.prior_nuts.save_motion_posterior`; required for it and for
     ``crowdgp_nuts_cal``)."""
     from crowdgp.analysis.method_jobs import MOTION_POSTERIOR_METHODS
     import crowdgp.inference.baseline_predictors  # noqa: F401  (registers the baselines)
-    import crowdgp.inference.igp_predictor  # noqa: F401
+    import crowdgp.inference.igp.predictor  # noqa: F401
     import crowdgp.inference.nuts_fit  # noqa: F401
     import crowdgp.inference.ours_predictor  # noqa: F401
-    import crowdgp.inference.recalibrated_predictor  # noqa: F401
-    import crowdgp.inference.residual_predictor  # noqa: F401
+    import crowdgp.inference.motion_gp.recalibrated_predictor  # noqa: F401
+    import crowdgp.inference.motion_gp.predictor  # noqa: F401
     from crowdgp.inference.predictors import REGISTRY
 
     out = []
@@ -131,7 +131,7 @@ def _fit_stage(scene, config, out: Path, cache, stages):
     """MAP fit -> ``model.nc``, ``hyperparameters.txt``, ``lengthscales.png`` (reused if cached)."""
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales
     from crowdgp.inference.training import train
-    from crowdgp.modelfile import load_model, save_model
+    from crowdgp.inference.model_file import load_model, save_model
 
     key = cache.key("fit")
     if cache.lookup("fit", key) is not None:
@@ -176,7 +176,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.nuts_fit import run_nuts_fit
-    from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.inference.posterior_file import load_posterior, save_posterior
     from crowdgp.scene import sha256_file
 
     target = out / "posterior.nc"
@@ -211,10 +211,10 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     ``run.json`` block."""
     import arviz as az
 
-    from crowdgp.inference.residual_motion_nuts import load_motion_posterior, save_motion_posterior
-    from crowdgp.inference.residual_predictor import fit_motion_nuts_on
+    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior, save_motion_posterior
+    from crowdgp.inference.motion_gp.predictor import fit_motion_nuts_on
     from crowdgp.models.features import train_split
-    from crowdgp.models.residual_model import ResidualOptions
+    from crowdgp.models.motion_gp.correction import ResidualOptions
     from crowdgp.scene import sha256_file
 
     target = out / "motion_posterior.nc"

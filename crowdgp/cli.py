@@ -99,7 +99,7 @@ def cmd_data_info(args) -> int:
 def cmd_fit(args) -> int:
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales, plot_training_tracks
     from crowdgp.inference.training import train
-    from crowdgp.modelfile import save_model
+    from crowdgp.inference.model_file import save_model
     from crowdgp.models.features import true_goals
 
     config = _load_config(args)
@@ -136,7 +136,7 @@ def _fit_nuts(args, scene, config) -> int:
     from crowdgp.analysis.diagnostics import diagnostics_report
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.nuts_fit import run_nuts_fit
-    from crowdgp.posteriorfile import save_posterior
+    from crowdgp.inference.posterior_file import save_posterior
 
     print(f"NUTS for {2 * scene.num_goals} GPs ({config.mean_function} mean, weak priors): {config.nuts_chains} "
           f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "

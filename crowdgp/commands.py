@@ -15,7 +15,7 @@ from crowdgp.provenance import stamp
 def fitted_model(args, scene, config):
     """The model of ``--model``, checked against the scene, or a fresh fit (and say so)."""
     from crowdgp.inference.training import train
-    from crowdgp.modelfile import load_model
+    from crowdgp.inference.model_file import load_model
 
     if args.model:
         loaded = load_model(args.model)

@@ -392,7 +392,7 @@ def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: st
     """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).
 
     Args:
-        posterior: a posterior file path (:mod:`crowdgp.posteriorfile`), its ``DataTree``, or a
+        posterior: a posterior file path (:mod:`crowdgp.inference.posterior_file`), its ``DataTree``, or a
             :class:`NutsFit`; ``None`` samples one now with the defaults (slow: minutes).
         fit: ignored (the registry passes the MAP fit to every ``ours*`` method); the training
             data for "own+train" conditioning comes from the posterior file.
@@ -409,7 +409,7 @@ def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: st
     else:
         if not isinstance(posterior, xr.DataTree):
             from crowdgp.fileformat import check_data_hash
-            from crowdgp.posteriorfile import load_posterior
+            from crowdgp.inference.posterior_file import load_posterior
 
             loaded = load_posterior(posterior)
             check_data_hash(posterior, loaded.data_hash, scene.data_hash)

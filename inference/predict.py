@@ -140,7 +140,7 @@ _FORECAST_VARS = ("samples_px", "samples_m", "mean_px", "mean_m", "goal_posterio
 
 def save_forecast(path, fc: CrowdForecast, provenance: dict):
     """Write the forecast atomically with its format, version and content checksum."""
-    from crowdgp.modelfile import content_hash
+    from crowdgp.inference.model_file import content_hash
 
     ds = forecast_dataset(fc, provenance)
     ds.attrs.update(format=FORECAST_FORMAT, format_version=FORECAST_VERSION)
@@ -156,7 +156,7 @@ def load_forecast(path) -> xr.Dataset:
     from pathlib import Path
 
     from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf
-    from crowdgp.modelfile import content_hash
+    from crowdgp.inference.model_file import content_hash
 
     path = Path(path)
     ds = read_netcdf(path, "forecast")

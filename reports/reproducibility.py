@@ -81,7 +81,7 @@ print(hyperparameter_table(fit, scene.destinations_px))
 
 # %%
 from crowdgp.inference.nuts_fit import run_nuts_fit
-from crowdgp.posteriorfile import load_posterior, save_posterior
+from crowdgp.inference.posterior_file import load_posterior, save_posterior
 
 nuts = run_nuts_fit(scene, config, progress=False)
 posterior_path = save_posterior(OUT / "posterior.nc", nuts.posterior, config, scene.data_hash,

@@ -26,7 +26,7 @@ from crowdgp.inference import training
 
 from crowdgp.cli import main
 from crowdgp.config import Config, quick_config
-from crowdgp.modelfile import load_model
+from crowdgp.inference.model_file import load_model
 
 FRAME, ROBOT, ROBOT_GOAL = 4325, 75, 1
 SUBCOMMANDS = [["data"], ["data", "fetch"], ["data", "info"], ["fit"], ["predict"], ["reproduce"]]
@@ -339,7 +339,7 @@ def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitt
     """``--inference nuts`` with ``crowdgp`` (and not ``ours``) samples only the motion prior's
     posterior (the quick config's 2 chains x (50 + 50)), evaluates ``crowdgp_nuts`` beside
     ``crowdgp`` with sample-based rows, and a second run that is given the file predicts the same."""
-    from crowdgp.inference.residual_motion_nuts import load_motion_posterior
+    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
 
     out_dir = work / "tmp" / "rn"
     base = ["reproduce", *TINY, "--data", eth_dir, "--methods", "crowdgp", "crowdgp_cal", "constant_velocity",

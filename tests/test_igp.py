@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import scipy.stats
 from crowdgp.inference.crowd import observe_crowd
-from crowdgp.inference.igp_fit import fit_hyperparams, training_tracks
-from crowdgp.inference.igp_predictor import IGPPredictor, bucket, build_igp
+from crowdgp.inference.igp.fit import fit_hyperparams, training_tracks
+from crowdgp.inference.igp.predictor import IGPPredictor, bucket, build_igp
 from crowdgp.models.features import train_split
-from crowdgp.models.igp import (
+from crowdgp.models.igp.model import (
     GoalSpec,
     IGPHyperparams,
     effective_sample_size,
@@ -25,7 +25,7 @@ from crowdgp.models.igp import (
     log_marginal_likelihood,
     posterior,
 )
-from crowdgp.models.igp_kernels import AxisHyper, cross_covariance, gram
+from crowdgp.models.igp.kernels import AxisHyper, cross_covariance, gram
 from scenes import straight_tracks, write_scene
 
 from crowdgp.config import Config

@@ -1,4 +1,4 @@
-"""The model file (``crowdgp.modelfile``): bitwise round trip, clear errors for damaged or foreign
+"""The model file (``crowdgp.inference.model_file``): bitwise round trip, clear errors for damaged or foreign
 files, atomic writes."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from crowdgp.models.features import GoalData, Pairs
 
 from crowdgp.config import Config
 from crowdgp.errors import ModelFileError
-from crowdgp.modelfile import FORMAT_VERSION, KIND, content_hash, load_model, save_model
+from crowdgp.inference.model_file import FORMAT_VERSION, KIND, content_hash, load_model, save_model
 
 DATA_HASH = "ab" * 32
 DEST = np.array([[12.5, 300.25], [600.0, 1.0 / 3.0]])
@@ -301,7 +301,7 @@ def test_truncated_at_every_tenth(model_path, tmp_path):
 
 def test_posterior_file_errors(tmp_path):
     """The posterior file: variables it needs and the version attribute are checked too."""
-    from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.inference.posterior_file import load_posterior, save_posterior
 
     dims = ("chain", "draw", "goal", "axis")
     shape = (1, 3, 2, 2)

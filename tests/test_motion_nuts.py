@@ -1,5 +1,5 @@
 """Full Bayes for crowdgp's motion prior: the composite-likelihood adjustment, NUTS, the files and
-the per-draw rollout (:mod:`crowdgp.inference.residual_motion_nuts`)."""
+the per-draw rollout (:mod:`crowdgp.inference.motion_gp.prior_nuts`)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scenes
-from crowdgp.inference import residual_motion_nuts as rmn
-from crowdgp.inference.residual_motion_fit import MotionWindows, _sites, fit_motion, motion_windows
-from crowdgp.models import residual_motion as rm
+from crowdgp.inference.motion_gp import prior_nuts as rmn
+from crowdgp.inference.motion_gp.prior_fit import MotionWindows, _sites, fit_motion, motion_windows
+from crowdgp.models.motion_gp import prior as rm
 from numpyro.infer.util import log_density, log_likelihood
 
 from crowdgp.config import Config
@@ -203,13 +203,13 @@ def test_motion_posterior_file_round_trip_and_bad_files(posterior, tmp_path):
 
 
 def test_simulate_motion_draws_gives_each_block_its_draw():
-    from crowdgp.inference.residual_rollout import (
+    from crowdgp.inference.motion_gp.rollout import (
         motion_features,
         residual_features,
         simulate_motion,
         simulate_motion_draws,
     )
-    from crowdgp.models.residual_model import ResidualOptions
+    from crowdgp.models.motion_gp.correction import ResidualOptions
     from test_residual import _crowd, _hist, _mp
 
     opts = ResidualOptions(history_steps=6, velocity_window=2, gp_gain=0.0)
@@ -229,9 +229,9 @@ def test_simulate_motion_draws_gives_each_block_its_draw():
 
 
 def test_predictor_with_draws(posterior):
-    from crowdgp.inference.residual_motion_fit import MotionFit
-    from crowdgp.inference.residual_predictor import ResidualPredictor
-    from crowdgp.models.residual_model import ResidualOptions
+    from crowdgp.inference.motion_gp.prior_fit import MotionFit
+    from crowdgp.inference.motion_gp.predictor import ResidualPredictor
+    from crowdgp.models.motion_gp.correction import ResidualOptions
     from test_residual import CFG, _crowd, _hist
 
     opts = ResidualOptions(history_steps=6, gp_gain=0.0)

@@ -105,7 +105,7 @@ def test_arviz_conversion_has_named_dims_and_coords(synthetic):
 def test_posterior_file_round_trip(synthetic, tmp_path):
     import arviz
 
-    from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.inference.posterior_file import load_posterior, save_posterior
 
     _, nf = synthetic
     config = Config(prior="weak")
@@ -232,7 +232,7 @@ def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
     """``crowdgp fit --inference nuts`` with tiny counts: the posterior file loads back, the
     diagnostics report renders and says, in words, what 20 draws of one chain cannot show."""
     from crowdgp.cli import main
-    from crowdgp.posteriorfile import load_posterior
+    from crowdgp.inference.posterior_file import load_posterior
 
     out = tmp_path / "posterior.nc"
     rc = main(["fit", "--inference", "nuts", "--data", str(eth_dir), "--out", str(out), "--reports",
@@ -260,7 +260,7 @@ def test_posterior_keeps_each_gps_sampling_time_and_the_benchmark_reads_it(synth
     """``gp_seconds`` (goal, axis) survives the posterior file; the benchmark's full-run summary
     turns it into effective samples per second per GP."""
     from crowdgp.analysis.benchmark_nuts import full_run_summary
-    from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.inference.posterior_file import load_posterior, save_posterior
 
     _, nf = synthetic
     path = save_posterior(tmp_path / "p.nc", nf.posterior, Config(), "ab" * 32)
@@ -276,7 +276,7 @@ def test_posterior_keeps_each_gps_sampling_time_and_the_benchmark_reads_it(synth
 
 def test_per_gp_markdown_lists_every_gp(synthetic, tmp_path):
     from crowdgp.analysis.benchmark_nuts import full_run_summary, per_gp_markdown
-    from crowdgp.posteriorfile import load_posterior, save_posterior
+    from crowdgp.inference.posterior_file import load_posterior, save_posterior
 
     _, nf = synthetic
     tree = load_posterior(save_posterior(tmp_path / "p.nc", nf.posterior, Config(), "ab" * 32)).tree

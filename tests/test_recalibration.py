@@ -1,5 +1,5 @@
-"""Online recalibration (:mod:`crowdgp.models.recalibration`,
-:mod:`crowdgp.inference.recalibrated_predictor`): the map against a brute-force CDF, the remap's
+"""Online recalibration (:mod:`crowdgp.models.motion_gp.recalibration`,
+:mod:`crowdgp.inference.motion_gp.recalibrated_predictor`): the map against a brute-force CDF, the remap's
 invariants, the calibration it promises, and the past windows against the training windows."""
 
 from __future__ import annotations
@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 import scenes
 from crowdgp.inference.crowd import observe_crowd
-from crowdgp.inference.recalibrated_predictor import (
+from crowdgp.inference.motion_gp.recalibrated_predictor import (
     RecalibratedPredictor,
     RecalibrationOptions,
     past_levels,
     past_windows,
 )
-from crowdgp.inference.residual_motion_fit import fit_motion, motion_windows
-from crowdgp.inference.residual_predictor import ResidualPredictor
-from crowdgp.models.recalibration import (
+from crowdgp.inference.motion_gp.prior_fit import fit_motion, motion_windows
+from crowdgp.inference.motion_gp.predictor import ResidualPredictor
+from crowdgp.models.motion_gp.recalibration import (
     LEVEL_GRID,
     calibration_cdf,
     calibration_cdfs,
@@ -30,8 +30,8 @@ from crowdgp.models.recalibration import (
     recalibrate,
     recalibrate_step,
 )
-from crowdgp.models.residual_model import ResidualOptions
-from crowdgp.models.residual_motion import window_moments
+from crowdgp.models.motion_gp.correction import ResidualOptions
+from crowdgp.models.motion_gp.prior import window_moments
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -14,11 +14,11 @@ from scipy.stats import lognorm, multivariate_normal, norm
 
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
-from crowdgp.inference.residual_fit import ResidualPairs, fit_residual, mean_velocity
-from crowdgp.inference.residual_predictor import ResidualPredictor
-from crowdgp.inference.residual_rollout import residual_features, simulate_residual
+from crowdgp.inference.motion_gp.correction_fit import ResidualPairs, fit_residual, mean_velocity
+from crowdgp.inference.motion_gp.predictor import ResidualPredictor
+from crowdgp.inference.motion_gp.rollout import residual_features, simulate_residual
 from crowdgp.models import kernels
-from crowdgp.models.residual_model import (
+from crowdgp.models.motion_gp.correction import (
     PRIOR_LOC,
     PRIOR_SCALE,
     MEAN_PRIOR_SCALE,
@@ -82,7 +82,7 @@ def test_dtc_with_all_points_inducing_is_exact_gp():
     rng = np.random.default_rng(2)
     x, y, d = rng.normal(size=(8, 2)), rng.normal(size=(8, 2)), 2
     p = _params(d, rng)
-    from crowdgp.models.residual_model import GPHyper
+    from crowdgp.models.motion_gp.correction import GPHyper
 
     pred = dtc_precompute(GPHyper(**p), x, y, x, 1e-10)
     xs = rng.normal(size=2)
@@ -184,11 +184,11 @@ def test_gaussian_hdr_coverage_is_nominal():
     np.testing.assert_allclose(inside.mean(0), [0.5, 0.9], atol=0.03)
 
 
-# --- the motion prior (models/residual_motion.py) ------------------------------------------------
+# --- the motion prior (models/motion_gp/prior.py) ------------------------------------------------
 
-from crowdgp.inference.residual_motion_fit import frame_of_history  # noqa: E402
-from crowdgp.inference.residual_rollout import motion_features, simulate_motion  # noqa: E402
-from crowdgp.models import residual_motion as rm  # noqa: E402
+from crowdgp.inference.motion_gp.prior_fit import frame_of_history  # noqa: E402
+from crowdgp.inference.motion_gp.rollout import motion_features, simulate_motion  # noqa: E402
+from crowdgp.models.motion_gp import prior as rm  # noqa: E402
 
 
 def _mp(phi=0.8, q_d=0.5, q_u=0.02, r=1.0, kappa=0.0, pool=rm.NO_POOL, kappa_r=0.0):
@@ -342,7 +342,7 @@ def test_motion_rollout_mean_and_variance_are_closed_form():
 
 def test_motion_predictor_with_gp_correction(small_fit):
     opts = dataclasses.replace(small_fit.opts, motion=True, gp_gain=0.5, history_steps=4)
-    from crowdgp.inference.residual_motion_fit import MotionFit
+    from crowdgp.inference.motion_gp.prior_fit import MotionFit
 
     pred = ResidualPredictor(small_fit, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
     crowd = _crowd(_hist(), robot=1, robot_goal=1)

@@ -41,6 +41,24 @@ def _run(cmd: list[str], cwd: Path, env: dict | None = None) -> subprocess.Compl
     return proc
 
 
+#: source folder -> package it installs as (``[tool.setuptools.package-dir]``)
+PACKAGE_DIRS = {"crowdgp": "crowdgp", "models": "crowdgp.models", "inference": "crowdgp.inference",
+                "analysis": "crowdgp.analysis"}
+
+
+def source_modules() -> list[str]:
+    """Every module of the source tree by its installed name (``models/igp/fit.py`` ->
+    ``crowdgp.models.igp.fit``), so a subpackage missing from ``pyproject.toml``'s explicit
+    package list fails the import from the wheel."""
+    names = []
+    for folder, package in PACKAGE_DIRS.items():
+        for path in sorted((REPO / folder).rglob("*.py")):
+            parts = path.relative_to(REPO / folder).with_suffix("").parts
+            parts = parts[:-1] if parts[-1] == "__init__" else parts
+            names.append(".".join((package, *parts)))
+    return names
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("wheel")
@@ -86,7 +104,9 @@ def test_installed_wheel_imports_without_the_source_tree(wheel, tmp_path):
         import crowdgp, crowdgp.models.gp, crowdgp.inference.rollout, crowdgp.analysis.table
         from crowdgp.fetch import expected_hashes
         target = pathlib.Path({str(target)!r}).resolve()
-        for mod in (crowdgp, crowdgp.models.gp, crowdgp.inference.rollout, crowdgp.analysis.table):
+        import importlib
+        for name in {source_modules()!r}:
+            mod = importlib.import_module(name)
             path = pathlib.Path(mod.__file__).resolve()
             assert target in path.parents, (mod.__name__, path)
         for name in ("models", "inference", "analysis"):

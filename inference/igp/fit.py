@@ -3,7 +3,7 @@
 Hyperparameters (:func:`fit_hyperparams`): type-II maximum likelihood, per axis, of the sum of
 per-track log marginal likelihoods with shared hyperparameters, over the training pedestrians'
 whole tracks (``split.train_ids``), each track in the prediction convention of
-:mod:`crowdgp.models.igp` (time relative to its last step, positions centred on its mean). Tracks are padded to one length and vmapped; L-BFGS-B (scipy) on ``jax.value_and_grad``
+:mod:`crowdgp.models.igp.model` (time relative to its last step, positions centred on its mean). Tracks are padded to one length and vmapped; L-BFGS-B (scipy) on ``jax.value_and_grad``
 of a jitted objective over log-parameters within :data:`LOG_BOUNDS`.
 
 Goal rule (:func:`goal_study`): among :data:`GOAL_DISTANCES_PX` x
@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
-from crowdgp.models.igp import (
+from crowdgp.models.igp.model import (
     GoalSpec,
     IGPHyperparams,
     agent_posterior,
@@ -51,7 +51,7 @@ from crowdgp.models.igp import (
     log_marginal_likelihood,
     posterior,
 )
-from crowdgp.models.igp_kernels import AxisHyper
+from crowdgp.models.igp.kernels import AxisHyper
 from numpy.typing import NDArray
 
 from crowdgp.config import Config

@@ -1,8 +1,8 @@
 """The IGP baseline as a :class:`~crowdgp.inference.predictors.Predictor` (table name ``"igp"``).
 
-Built from the training pedestrians (:mod:`crowdgp.inference.igp_fit`: type-II ML
+Built from the training pedestrians (:mod:`crowdgp.inference.igp.fit`: type-II ML
 hyperparameters, goal rule chosen on the training set); predicts with
-:func:`crowdgp.models.igp.igp_predict` from each agent's observed prefix in the
+:func:`crowdgp.models.igp.model.igp_predict` from each agent's observed prefix in the
 :class:`~crowdgp.inference.crowd.Crowd` only.
 
 Shapes are padded to buckets so the jitted core compiles once per bucket, not once per call:
@@ -13,7 +13,7 @@ steps beyond ``H`` are sampled but left out of psi and of the output, which is e
 ``H`` steps of a GP sample over more steps are a sample over ``H`` steps). The weights depend on
 ``H`` (psi sums over ``t+1..t+H``), so ``horizon_independent`` is ``False``;
 :meth:`IGPPredictor.predict_horizons` predicts every horizon of an evaluation in one compiled
-call (:func:`~crowdgp.models.igp.igp_predict_horizons`: the same numbers as one call per ``H``).
+call (:func:`~crowdgp.models.igp.model.igp_predict_horizons`: the same numbers as one call per ``H``).
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from typing import NamedTuple
 import jax
 import numpy as np
 from crowdgp.inference.crowd import Crowd
-from crowdgp.inference.igp_fit import FitResult, GoalChoice, fit_hyperparams, goal_study
+from crowdgp.inference.igp.fit import FitResult, GoalChoice, fit_hyperparams, goal_study
 from crowdgp.inference.predictors import Prediction, register
 from crowdgp.models.features import Split
-from crowdgp.models.igp import GoalSpec, IGPHyperparams, igp_predict_horizons
+from crowdgp.models.igp.model import GoalSpec, IGPHyperparams, igp_predict_horizons
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
@@ -169,7 +169,7 @@ class IGPPredictor:
 @register("igp")
 def build_igp(scene: Scene, split: Split, config: Config) -> IGPPredictor:
     """IGP fitted on the training pedestrians ``split.train_ids`` (hyperparameters by type-II ML,
-    the goal rule by training-set error; see :mod:`crowdgp.inference.igp_fit`)."""
+    the goal rule by training-set error; see :mod:`crowdgp.inference.igp.fit`)."""
     fit = fit_hyperparams(scene, split.train_ids)
     choice = goal_study(scene, split.train_ids, fit.hyper, config)
     return IGPPredictor(fit.hyper, choice.spec, config, fit=fit, goal_choice=choice)

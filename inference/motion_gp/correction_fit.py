@@ -2,7 +2,7 @@
 
 Pairs (:func:`residual_pairs`): for a pedestrian observed at consecutive steps ``z_0 .. z_{T-1}``
 one pair per ``s = 1 .. T-2`` (a mean velocity needs ``v_{s-1}``, the target needs ``z_{s+1}``):
-input ``x_s`` and target ``y_s`` of :mod:`crowdgp.models.residual_model`, the neighbours being the
+input ``x_s`` and target ``y_s`` of :mod:`crowdgp.models.motion_gp.correction`, the neighbours being the
 ``universe`` pedestrians present at that frame, the goal the pedestrian's true goal
 (:func:`crowdgp.models.features.true_goals`, training only). Only frames before ``frame_stop``.
 
@@ -27,7 +27,7 @@ from numpyro.infer.util import log_density
 
 from crowdgp.config import Config
 from crowdgp.models.features import true_goals
-from crowdgp.models.residual_model import (
+from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
     GPHyper,
     ResidualOptions,

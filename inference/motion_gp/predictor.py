@@ -1,10 +1,10 @@
 """crowdgp's own method behind the predictor interface: ``crowdgp``.
 
 Fit on the split's training pedestrians (neighbours counted among them too, frames before the
-test part): the motion prior (:mod:`crowdgp.inference.residual_motion_fit`) and, when the GP
+test part): the motion prior (:mod:`crowdgp.inference.motion_gp.prior_fit`) and, when the GP
 correction is on (``opts.gp_gain > 0``) or the first attempt's dynamics are asked for
-(``opts.motion=False``), the heading-frame residual GP (:mod:`crowdgp.inference.residual_fit`).
-Then goal inference and the joint rollout of :mod:`crowdgp.inference.residual_rollout`. The
+(``opts.motion=False``), the heading-frame residual GP (:mod:`crowdgp.inference.motion_gp.correction_fit`).
+Then goal inference and the joint rollout of :mod:`crowdgp.inference.motion_gp.rollout`. The
 point prediction is the sample mean over ``config.num_samples`` samples.
 """
 
@@ -15,9 +15,9 @@ import numpy as np
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.predictors import Prediction, register
-from crowdgp.inference.residual_fit import ResidualFit, fit_on
-from crowdgp.inference.residual_motion_fit import MotionFit, fit_motion, motion_windows
-from crowdgp.inference.residual_rollout import (
+from crowdgp.inference.motion_gp.correction_fit import ResidualFit, fit_on
+from crowdgp.inference.motion_gp.prior_fit import MotionFit, fit_motion, motion_windows
+from crowdgp.inference.motion_gp.rollout import (
     motion_features,
     residual_features,
     simulate_motion,
@@ -25,8 +25,8 @@ from crowdgp.inference.residual_rollout import (
     simulate_residual,
 )
 from crowdgp.models.features import Split
-from crowdgp.models.residual_model import ResidualOptions
-from crowdgp.models.residual_motion import MotionParams
+from crowdgp.models.motion_gp.correction import ResidualOptions
+from crowdgp.models.motion_gp.prior import MotionParams
 from crowdgp.scene import Scene
 
 #: stride of the motion prior's training windows (every 2nd step: overlapping windows carry
@@ -42,7 +42,7 @@ class ResidualPredictor:
         config: grid size, window, samples. motion: the motion prior (needed when
         ``opts.motion``). opts: model options (default: ``fit.opts``). name: the method's name.
         motion_draws: posterior draws of the motion prior (leading axis ``(K,)``,
-            :func:`crowdgp.inference.residual_motion_nuts.posterior_draws`); the rollout then
+            :func:`crowdgp.inference.motion_gp.prior_nuts.posterior_draws`); the rollout then
             gives each block of samples its own draw (:func:`simulate_motion_draws`), ``motion``
             stays the MAP the adjustment was computed at.
     """
@@ -119,19 +119,19 @@ def motion_windows_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Conf
 
 def motion_flags(opts: ResidualOptions):
     """The motion model's site flags of ``opts``."""
-    from crowdgp.inference.residual_motion_nuts import MotionFlags
+    from crowdgp.inference.motion_gp.prior_nuts import MotionFlags
 
     return MotionFlags(opts.motion_speed, opts.motion_pool, opts.motion_speed_noise)
 
 
-#: the composite-likelihood adjustment of ``crowdgp_nuts`` (:mod:`~crowdgp.inference.residual_motion_nuts`)
+#: the composite-likelihood adjustment of ``crowdgp_nuts`` (:mod:`~crowdgp.inference.motion_gp.prior_nuts`)
 MOTION_ADJUSTMENT = "magnitude"
 
 
 def fit_motion_nuts_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
                        frame_stop: int | None = None, *, motion: MotionFit | None = None,
                        adjustment: str = MOTION_ADJUSTMENT, progress: bool = False):
-    """NUTS of the motion prior on ``ped_ids``' windows (:mod:`~crowdgp.inference.residual_motion_nuts`),
+    """NUTS of the motion prior on ``ped_ids``' windows (:mod:`~crowdgp.inference.motion_gp.prior_nuts`),
     from their MAP ``motion`` (fitted here when ``None``); sampler settings from the config's
     ``nuts_chains``, ``nuts_warmup``, ``nuts_draws``, ``nuts_target_accept``, ``nuts_max_tree_depth``,
     ``nuts_seed``.
@@ -140,7 +140,7 @@ def fit_motion_nuts_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Con
     """
     import jax
 
-    from crowdgp.inference.residual_motion_nuts import fit_motion_nuts
+    from crowdgp.inference.motion_gp.prior_nuts import fit_motion_nuts
 
     w = motion_windows_on(scene, ped_ids, opts, config, frame_stop)
     flags = motion_flags(opts)
@@ -161,13 +161,13 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
     """crowdgp with the motion prior's NUTS posterior (GP correction at its MAP).
 
     Args:
-        motion_posterior: a :class:`~crowdgp.inference.residual_motion_nuts.MotionPosterior`, its
-            ``DataTree`` or a file of :func:`~crowdgp.inference.residual_motion_nuts.save_motion_posterior`;
+        motion_posterior: a :class:`~crowdgp.inference.motion_gp.prior_nuts.MotionPosterior`, its
+            ``DataTree`` or a file of :func:`~crowdgp.inference.motion_gp.prior_nuts.save_motion_posterior`;
             ``None`` samples one now with the config's ``nuts_*`` settings (minutes).
         The posterior predictive uses the draws of
-        :func:`~crowdgp.inference.residual_motion_nuts.prediction_draws`.
+        :func:`~crowdgp.inference.motion_gp.prior_nuts.prediction_draws`.
     """
-    from crowdgp.inference.residual_motion_nuts import (
+    from crowdgp.inference.motion_gp.prior_nuts import (
         MotionPosterior,
         load_motion_posterior,
         prediction_draws,

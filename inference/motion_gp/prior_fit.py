@@ -1,18 +1,18 @@
-"""Training windows and the MAP fit of crowdgp's motion prior (:mod:`crowdgp.models.residual_motion`).
+"""Training windows and the MAP fit of crowdgp's motion prior (:mod:`crowdgp.models.motion_gp.prior`).
 
 Windows (:func:`motion_windows`): for each training pedestrian's observed steps before
-``frame_stop`` (consecutive rows of its track, as :func:`crowdgp.inference.residual_fit.residual_pairs`
+``frame_stop`` (consecutive rows of its track, as :func:`crowdgp.inference.motion_gp.correction_fit.residual_pairs`
 reads them) and every ``stride``-th step ``t`` with at least one earlier step: the last
 ``history_steps`` positions up to ``z_t`` and the next ``horizon`` positions, both relative to
 ``z_t`` in the heading frame of the mean of the last ``velocity_window`` steps before ``t``
 (:func:`frame_of_history`, also used at prediction time, so training and prediction read the
 past the same way).
 
-Fit (:func:`fit_motion`): the MAP of :func:`crowdgp.models.residual_motion.motion_model`'s log
+Fit (:func:`fit_motion`): the MAP of :func:`crowdgp.models.motion_gp.prior.motion_model`'s log
 joint (``numpyro.infer.util.log_density``) with scipy's L-BFGS-B on the jitted value and gradient
 over unconstrained parameters (logit phi, log sigma_d, log sigma_u, log sigma_r, log kappa,
 log kappa_r, log pool), best of :data:`STARTS`, as in
-:mod:`crowdgp.inference.residual_fit`.
+:mod:`crowdgp.inference.motion_gp.correction_fit`.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ import scipy.optimize
 from numpy.typing import NDArray
 from numpyro.infer.util import log_density
 
-from crowdgp.models.residual_model import MIN_SPEED
-from crowdgp.models.residual_motion import MotionParams, motion_model, params_from_sites
+from crowdgp.models.motion_gp.correction import MIN_SPEED
+from crowdgp.models.motion_gp.prior import MotionParams, motion_model, params_from_sites
 from crowdgp.scene import Scene
 
 

@@ -1,6 +1,6 @@
 """Full Bayes for crowdgp's motion prior: NUTS on a magnitude-adjusted composite likelihood.
 
-The motion prior (:func:`crowdgp.models.residual_motion.motion_model`) is fitted to a *composite*
+The motion prior (:func:`crowdgp.models.motion_gp.prior.motion_model`) is fitted to a *composite*
 likelihood: every training window contributes the marginal predictive density of each of its next
 ``H`` positions, and windows of one pedestrian overlap. Its MAP is a consistent M-estimate, but the
 composite likelihood counts each observation many times (up to ``H`` horizons of up to ``H / stride``
@@ -41,7 +41,7 @@ result is an ArviZ ``DataTree`` (``posterior`` with dim ``axis`` = along, latera
 the adjustment in ``constant_data``), saved to netCDF by :func:`save_motion_posterior`.
 
 The lateral axis of the MAP fit has a second mode (white velocity jitter with no observation noise,
-:data:`crowdgp.inference.residual_motion_fit.STARTS`); the chains start in the best mode, and
+:data:`crowdgp.inference.motion_gp.prior_fit.STARTS`); the chains start in the best mode, and
 :func:`fit_motion_nuts` records the adjusted log-joint gap to the other start's optimum.
 """
 
@@ -57,8 +57,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import xarray as xr
-from crowdgp.inference.residual_motion_fit import MotionFit, MotionWindows, _sites
-from crowdgp.models.residual_motion import (
+from crowdgp.inference.motion_gp.prior_fit import MotionFit, MotionWindows, _sites
+from crowdgp.models.motion_gp.prior import (
     MotionParams,
     motion_model,
     params_from_sites,
@@ -246,8 +246,8 @@ def fit_motion_nuts(windows: MotionWindows, fit: MotionFit, *, key, flags: Motio
     """NUTS on ``prior x L_c^w`` from the MAP ``fit`` of the same ``windows`` (module docstring).
 
     Args:
-        windows: training windows (:func:`~crowdgp.inference.residual_motion_fit.motion_windows`).
-        fit: their MAP (:func:`~crowdgp.inference.residual_motion_fit.fit_motion` with ``flags``).
+        windows: training windows (:func:`~crowdgp.inference.motion_gp.prior_fit.motion_windows`).
+        fit: their MAP (:func:`~crowdgp.inference.motion_gp.prior_fit.fit_motion` with ``flags``).
         key: a ``jax.random.key`` (chain starts and sampling). flags: the model's optional sites
             (default :class:`MotionFlags`: speed scaling and pooling, as the default fit).
         adjustment: ``"magnitude"`` (the likelihood to the power ``w``), ``"curvature"`` (the
@@ -362,7 +362,7 @@ def posterior_draws(tree: xr.DataTree, num_draws: int | None = None) -> MotionPa
 def prediction_draws(tree: xr.DataTree, config: Config) -> MotionParams:
     """The draws a posterior-predictive rollout uses: ``K = config.nuts_predict_draws`` (0: one per
     Monte Carlo sample), at most the posterior's draws and ``config.num_samples`` (more draws than
-    samples would only be cut off, :func:`~crowdgp.inference.residual_rollout.simulate_motion_draws`)."""
+    samples would only be cut off, :func:`~crowdgp.inference.motion_gp.rollout.simulate_motion_draws`)."""
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
     k = config.nuts_predict_draws or config.num_samples
     return posterior_draws(tree, min(k, total, config.num_samples))

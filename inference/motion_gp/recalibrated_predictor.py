@@ -1,13 +1,13 @@
 """crowdgp with online recalibration: ``crowdgp_cal`` and ``crowdgp_nuts_cal`` (issue 8).
 
-The wrapped method's samples are remapped (:mod:`crowdgp.models.recalibration`) so that their
+The wrapped method's samples are remapped (:mod:`crowdgp.models.motion_gp.recalibration`) so that their
 highest-density levels follow the distribution that the truth's levels had in the scene's
 recent past. The past is what the crowd object already holds (observed positions up to ``t``):
 
 - **windows** (:func:`past_windows`): every agent of the crowd (predicted or gone) and every
   observed position ``z_j`` of it that has a later observed position in the same contiguous run;
   the window's history is the run up to ``z_j`` (the motion prior's input, in ``z_j``'s heading
-  frame, :func:`crowdgp.inference.residual_motion_fit.frame_of_history`), its future the run's
+  frame, :func:`crowdgp.inference.motion_gp.prior_fit.frame_of_history`), its future the run's
   next ``H`` positions, all at or before ``t``;
 - **levels** (:func:`past_levels`): at each step ``k`` the level of the observed ``z_{j+k}`` under
   the motion prior's closed-form predictive (its MAP, the same reference the remap uses);
@@ -32,12 +32,12 @@ from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import bucket
 from crowdgp.inference.predictors import Prediction, register
-from crowdgp.inference.residual_motion_fit import MotionWindows
-from crowdgp.inference.residual_rollout import motion_features
+from crowdgp.inference.motion_gp.prior_fit import MotionWindows
+from crowdgp.inference.motion_gp.rollout import motion_features
 from crowdgp.models.features import Split
-from crowdgp.models.recalibration import calibration_cdfs, gaussian_level, recalibrate
-from crowdgp.models.residual_model import MIN_SPEED, ResidualOptions
-from crowdgp.models.residual_motion import MotionParams, window_moments
+from crowdgp.models.motion_gp.recalibration import calibration_cdfs, gaussian_level, recalibrate
+from crowdgp.models.motion_gp.correction import MIN_SPEED, ResidualOptions
+from crowdgp.models.motion_gp.prior import MotionParams, window_moments
 from crowdgp.scene import Scene
 
 
@@ -48,10 +48,10 @@ class RecalibrationOptions:
 
     Attributes:
         prior_count: ``n0``, pseudo-windows of the prior map (the Dirichlet process's
-            concentration, :func:`crowdgp.models.recalibration.calibration_cdf`).
+            concentration, :func:`crowdgp.models.motion_gp.recalibration.calibration_cdf`).
         lookback: steps back from ``t`` within which a window's truth must have been observed.
         chain: each step's prior is the previous step's map (else "calibrated" at every step,
-            :func:`crowdgp.models.recalibration.calibration_cdfs`).
+            :func:`crowdgp.models.motion_gp.recalibration.calibration_cdfs`).
         min_history: a window counts only when its history holds at least this many observed
             positions (the filter reads at most ``ResidualOptions.history_steps``): the early
             windows of a track have a wide velocity prior, unlike the predictions made later.
@@ -80,7 +80,7 @@ def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
 def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: ResidualOptions,
                 horizon: int) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """The windows of one observed run ``z (m, 2)`` px ending at the positions ``ends (W,)``
-    (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.inference.residual_motion_fit.frame_of_history`
+    (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.inference.motion_gp.prior_fit.frame_of_history`
     gives for ``z[: e + 1]`` and the next ``horizon`` positions of the run, for every ``e`` at once.
 
     Returns ``hist (W, L, 2)``, ``hist_mask (W, L)``, ``speed (W,)``, ``future (W, H, 2)``,
@@ -112,7 +112,7 @@ def past_windows(crowd: Crowd, opts: ResidualOptions, horizon: int,
                  lookback: int) -> tuple[MotionWindows, NDArray[np.int64]]:
     """The crowd's windows with a truth observed in the last ``lookback`` steps (module docstring).
 
-    Returns ``(windows, end)``: :class:`~crowdgp.inference.residual_motion_fit.MotionWindows` (px,
+    Returns ``(windows, end)``: :class:`~crowdgp.inference.motion_gp.prior_fit.MotionWindows` (px,
     each in its own heading frame; ``ped_ids`` the agents' ids, ``-1`` for the crowd's others)
     and ``end (W,)``, the history column of each window's last observed position ``z_j``.
     """
@@ -181,7 +181,7 @@ class RecalibratedPredictor:
     """A crowdgp predictor whose samples are recalibrated online (module docstring).
 
     Args:
-        base: the wrapped :class:`~crowdgp.inference.residual_predictor.ResidualPredictor`
+        base: the wrapped :class:`~crowdgp.inference.motion_gp.predictor.ResidualPredictor`
             (its ``motion`` MAP is the reference predictive).
         options: :class:`RecalibrationOptions`. name: the method's name.
     """
@@ -216,7 +216,7 @@ class RecalibratedPredictor:
 def build_cal(scene: Scene, split: Split, config: Config, *, options: RecalibrationOptions | None = None,
               **kw) -> RecalibratedPredictor:
     """``crowdgp`` (MAP) with online recalibration."""
-    from crowdgp.inference.residual_predictor import build
+    from crowdgp.inference.motion_gp.predictor import build
 
     return RecalibratedPredictor(build(scene, split, config, **kw), options, name="crowdgp_cal")
 
@@ -225,7 +225,7 @@ def build_cal(scene: Scene, split: Split, config: Config, *, options: Recalibrat
 def build_nuts_cal(scene: Scene, split: Split, config: Config, *,
                    options: RecalibrationOptions | None = None, **kw) -> RecalibratedPredictor:
     """``crowdgp_nuts`` (the motion prior's posterior predictive) with online recalibration."""
-    from crowdgp.inference.residual_predictor import build_nuts
+    from crowdgp.inference.motion_gp.predictor import build_nuts
 
     return RecalibratedPredictor(build_nuts(scene, split, config, **kw), options,
                                  name="crowdgp_nuts_cal")

@@ -21,7 +21,7 @@ sigma_n^2))``, ``v = u + R y``, ``z <- z + v``. All agents and samples in one ``
 That is the first attempt's rollout (``ResidualOptions(motion=False)``).
 
 The default rollout (:func:`simulate_motion`, ``opts.motion``): each agent's state of the motion
-prior (:mod:`crowdgp.models.residual_motion`) is drawn from the Kalman-filtered posterior of its
+prior (:mod:`crowdgp.models.motion_gp.prior`) is drawn from the Kalman-filtered posterior of its
 last ``L`` observed positions (:func:`motion_features`) and propagated by the prior's dynamics,
 with the GP's mean at the same sample's heading-frame grid added to the velocity deviation,
 times ``opts.gp_gain``; antithetic normals.
@@ -41,9 +41,9 @@ from numpy.typing import NDArray
 
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import FAR_AWAY, bucket
-from crowdgp.inference.residual_fit import mean_velocity
-from crowdgp.inference.residual_motion_fit import frame_of_history
-from crowdgp.models.residual_model import (
+from crowdgp.inference.motion_gp.correction_fit import mean_velocity
+from crowdgp.inference.motion_gp.prior_fit import frame_of_history
+from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
     ResidualOptions,
     assemble_input,
@@ -54,7 +54,7 @@ from crowdgp.models.residual_model import (
     target_of,
     velocity_of,
 )
-from crowdgp.models.residual_motion import MotionParams, filter_history
+from crowdgp.models.motion_gp.prior import MotionParams, filter_history
 
 
 class ResidualFeatures(NamedTuple):
@@ -270,7 +270,7 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     """Joint rollout with the motion prior and the GP correction (Algorithm 1 with this model).
 
     Each agent's state ``(p, u, d)`` per axis of its ``t``-frame is drawn from the filtered
-    posterior of its history (:func:`crowdgp.models.residual_motion.filter_history`); for ``k =
+    posterior of its history (:func:`crowdgp.models.motion_gp.prior.filter_history`); for ``k =
     1..H``: ``u <- u + w_u``, ``d <- phi d + w_d + beta c``, ``p <- p + u + d`` where ``c`` is the
     GP's mean correction (``opts.gp_gain = beta``) at the agent's heading-frame grid of the same
     sample's positions, goal and speed, rotated into the ``t``-frame; the reported position is
@@ -350,7 +350,7 @@ def simulate_motion_draws(draws: MotionParams, pred: DTCPredictor | None, feats:
     """Full-Bayes rollout: :func:`simulate_motion` under each of ``K`` posterior draws.
 
     ``draws`` has a leading axis ``(K,)`` on every field (``(K, 2)`` per-axis parameters,
-    :func:`crowdgp.inference.residual_motion_nuts.posterior_draws`). The ``S = num_samples``
+    :func:`crowdgp.inference.motion_gp.prior_nuts.posterior_draws`). The ``S = num_samples``
     samples are split into ``K`` blocks of ``ceil(S / K)`` (the last block cut): block ``k`` is
     :func:`simulate_motion` with draw ``k`` and key ``fold_in(key, k)``, so each sample's whole
     path (filtered state, dynamics, noise) uses one draw — the posterior predictive, parameter

@@ -8,11 +8,11 @@ with ``Matern_5/2(r) = (1 + sqrt(5) r + 5 r^2 / 3) exp(-sqrt(5) r)`` (GPML ``cov
 ``d = 5`` plus ``covLINiso`` plus ``covNoise``; scikit-learn: ``ConstantKernel * Matern(nu=2.5) +
 ConstantKernel * DotProduct(sigma_0=0) + WhiteKernel``). The linear part has its origin at
 ``tau = 0``; the callers pass times *relative to the prediction step* (``tau = s - t``) and
-positions centred on the mean of the observed prefix (see :mod:`crowdgp.models.igp` for the
+positions centred on the mean of the observed prefix (see :mod:`crowdgp.models.igp.model` for the
 measurement behind that choice).
 
 Hyperparameters of one axis are an :class:`AxisHyper`; its fields may also carry a leading axis
-of size 2 (x, y) as in :class:`crowdgp.models.igp.IGPHyperparams`.
+of size 2 (x, y) as in :class:`crowdgp.models.igp.model.IGPHyperparams`.
 """
 
 from __future__ import annotations

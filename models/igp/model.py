@@ -5,11 +5,11 @@ Joint density over the future paths of all agents (Trautman & Krause 2010, eq. 3
     p(f^1..f^N | z) = (1/Z) psi(f^1..f^N) prod_i p(f^i | z^i)
 
 - ``p(f^i | z^i)``: independent GP posteriors per agent and axis over time (kernel in
-  :mod:`crowdgp.models.igp_kernels`), conditioned on the agent's own observed prefix and on one
+  :mod:`crowdgp.models.igp.kernels`), conditioned on the agent's own observed prefix and on one
   extra noisy *goal observation* at its estimated arrival time.
 - Goal (Vemula et al. 2017, Sec. V-B): a pedestrian's goal is unknown; it is placed along the
   average heading of its last ``heading_steps`` observed steps, ``D`` pixels ahead (``D`` chosen
-  on the training pedestrians, :mod:`crowdgp.inference.igp_fit`), reached at
+  on the training pedestrians, :mod:`crowdgp.inference.igp.fit`), reached at
   ``T = t + D / speed`` (speed: mean observed speed, px/step). The goal is therefore a point of the
   constant-velocity line at time ``T``: ``D`` sets how far out that anchor sits. The robot knows
   its goal. Below :data:`MIN_SPEED_PX` (a standing agent) no goal is placed.
@@ -23,7 +23,7 @@ Joint density over the future paths of all agents (Trautman & Krause 2010, eq. 3
   (``"map"``, Trautman's formulation) or the weighted mean. Weight degeneracy is reported as the
   effective sample size ``1 / sum w_k^2``.
 
-Conventions (measured on the 50 ETH training pedestrians, :func:`crowdgp.inference.igp_fit.
+Conventions (measured on the 50 ETH training pedestrians, :func:`crowdgp.inference.igp.fit.
 design_study`): time is relative to the prediction step (``tau = s - t``: the linear kernel's
 origin is ``t``) and positions are centred on the mean of the agent's *observed* positions (its
 prefix up to ``t``; zero prior mean). Training-set error of the goal-free GP mean extrapolation,
@@ -46,7 +46,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from crowdgp.models.igp_kernels import AxisHyper, cross_covariance, gram
+from crowdgp.models.igp.kernels import AxisHyper, cross_covariance, gram
 from jax import Array
 from jax.scipy.linalg import cho_solve, solve_triangular
 from jax.typing import ArrayLike

@@ -2,7 +2,7 @@
 
 In the default rollout (second attempt) this GP is a correction: its mean, times
 ``ResidualOptions.gp_gain``, bends the velocity of the damped-velocity motion prior
-(:mod:`crowdgp.models.residual_motion`); its own noise is not used there. The first attempt
+(:mod:`crowdgp.models.motion_gp.prior`); its own noise is not used there. The first attempt
 (``ResidualOptions(motion=False)``) used it alone, as described below.
 
 Beyond the paper (project issue 8). The paper's GP maps an occupancy grid to a velocity with
@@ -76,7 +76,7 @@ class ResidualOptions:
         goal_pairs: latest own pairs used for goal inference.
         jitter: added to K_ZZ's diagonal, px^2/step^2.
         motion: the rollout's dynamics are the damped-velocity motion prior of
-            :mod:`crowdgp.models.residual_motion` with the GP's mean as a correction (``False``:
+            :mod:`crowdgp.models.motion_gp.prior` with the GP's mean as a correction (``False``:
             the first attempt, velocity = recent mean + GP draw).
         history_steps: L, observed positions the motion prior's filter reads.
         motion_speed: the motion prior's innovations scale with the speed (``kappa``).

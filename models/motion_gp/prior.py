@@ -14,7 +14,7 @@ State ``s = (p, u, d)``: ``s_{k+1} = F s_k + w``, ``F = [[1, 1, phi], [0, 1, 0],
 
 The frame: positions relative to ``z_t`` (the prediction frame's position) in the heading frame of
 the mean of the last ``K`` observed steps, which depends on the observed past only
-(:func:`crowdgp.inference.residual_motion_fit.frame_of_history`).
+(:func:`crowdgp.inference.motion_gp.prior_fit.frame_of_history`).
 
 History: a Kalman filter over the last ``L`` observed positions (:func:`kalman_filter`) with
 diffuse position and preferred-velocity priors (``DIFFUSE`` px^2, px^2/step^2) and the stationary
@@ -49,7 +49,7 @@ import numpyro.distributions as dist
 from jax import Array
 from jax.typing import ArrayLike
 
-from crowdgp.models.residual_model import SPEED_UNIT
+from crowdgp.models.motion_gp.correction import SPEED_UNIT
 
 #: position prior variance of the filter, px^2 (diffuse: the first observation fixes the position)
 DIFFUSE = 1e6
@@ -253,10 +253,10 @@ def motion_model(hist: ArrayLike, hist_mask: ArrayLike, speed: ArrayLike, future
             ``kappa_r`` (else 0).
         likelihood_scale: ``w``, the power of the composite likelihood (``numpyro.handlers.scale``
             on ``y``): 1 for the MAP; the magnitude adjustment ``w = p / tr(H^-1 J)`` for the
-            posterior that NUTS samples (:mod:`crowdgp.inference.residual_motion_nuts`).
+            posterior that NUTS samples (:mod:`crowdgp.inference.motion_gp.prior_nuts`).
         likelihood_at: ``None``, or a map ``MotionParams -> MotionParams`` of the parameters at
             which the likelihood is evaluated (the curvature adjustment's affine map around the
-            MAP, :func:`crowdgp.inference.residual_motion_nuts.curvature_map`); the prior stays
+            MAP, :func:`crowdgp.inference.motion_gp.prior_nuts.curvature_map`); the prior stays
             on the sampled parameters.
 
     Sites (batch ``(2,)``): ``phi``, ``sigma_d`` (sqrt q_d), ``sigma_u`` (sqrt q_u), ``sigma_r``

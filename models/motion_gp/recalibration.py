@@ -12,7 +12,7 @@ Everything is written for one step of one agent and ``vmap``-ed by the caller; a
 ``float64``; distances in pixels.
 
 **Reference predictive.** ``N(mu, diag(var_along, var_lateral))`` in the agent's heading frame (the
-motion prior's closed-form moments, :func:`crowdgp.models.residual_motion.window_moments`). Its
+motion prior's closed-form moments, :func:`crowdgp.models.motion_gp.prior.window_moments`). Its
 ``p`` highest-density region is the ellipse ``r^2 <= -2 log(1 - p)``, ``r^2`` the squared
 Mahalanobis distance, so the level of a point is ``u = 1 - exp(-r^2 / 2)`` (the chi-square(2)
 CDF, :func:`gaussian_level`).
