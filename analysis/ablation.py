@@ -49,7 +49,7 @@ motion prior + speed scaling           -0.60 / -0.82         -0.93 / -1.35      
                                                                                    -2.61 [-6.15,+1.54]
 =====================================  ====================  ====================  ====================
 
-Choice: the GP correction with gain 0.25 (``ResidualOptions.gp_gain``): every ADE and FDE interval
+Choice: the GP correction with gain 0.25 (``MotionGPOptions.gp_gain``): every ADE and FDE interval
 at H >= 2 below zero (as for the motion prior alone), and better than the motion prior alone at
 every H (ADE 3.01 / 5.26 / 8.47 / 12.85 px at H = 2 / 5 / 10 / 20 against 3.10 / 5.58 / 9.36 /
 14.51); gain 0.5 is worse than 0.25 at H >= 5 and its FDE interval at H = 20 crosses zero (the
@@ -73,7 +73,7 @@ What did not reach the target on the folds: the 50% region is too wide at short 
 0.71 at H = 1, 0.63 at H = 2, 0.56 at H = 5 for nominal 0.50; within 5 points from H = 10); the
 90% region is within 5 points at every H (0.86 - 0.90).
 
-First attempt (kept as ``ResidualOptions(motion=False)``), measured last session on the same folds
+First attempt (kept as ``MotionGPOptions(motion=False)``), measured last session on the same folds
 (ADE px, (variant - constant velocity) with its paired 95% interval; cov50/cov90 the Gaussian-HDR
 coverage at step H):
 
@@ -125,18 +125,19 @@ from crowdgp.config import Config
 from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.predictors import Prediction
-from crowdgp.inference.motion_gp.recalibrated_predictor import RecalibratedPredictor, RecalibrationOptions
+from crowdgp.inference.motion_gp.recalibrated_predictor import RecalibratedPredictor
+from crowdgp.models.motion_gp.options import RecalibrationOptions
 from crowdgp.inference.motion_gp.correction_fit import fit_on
-from crowdgp.inference.motion_gp.predictor import ResidualPredictor, build, fit_motion_on
+from crowdgp.inference.motion_gp.predictor import MotionGPPredictor, build, fit_motion_on
 from crowdgp.models.features import train_split
-from crowdgp.models.motion_gp.correction import ResidualOptions
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.scene import Scene
 
 LEVELS = (0.5, 0.9)
-#: ResidualOptions fields that change the fit (the others only change the rollout)
+#: MotionGPOptions fields that change the fit (the others only change the rollout)
 FIT_FIELDS = ("velocity_window", "target", "heading_frame", "use_grid", "use_goal", "use_speed",
               "num_inducing", "jitter")
-#: ResidualOptions fields that change the motion prior's fit
+#: MotionGPOptions fields that change the motion prior's fit
 MOTION_FIELDS = ("velocity_window", "heading_frame", "history_steps", "motion_speed", "motion_pool",
                  "motion_speed_noise")
 
@@ -146,7 +147,7 @@ class FullBayes(NamedTuple):
     (:func:`crowdgp.inference.motion_gp.predictor.fit_motion_nuts_on`, the config's ``nuts_*``
     settings) instead of their MAP; the GP correction stays at its MAP."""
 
-    opts: ResidualOptions
+    opts: MotionGPOptions
     adjustment: str = "magnitude"
 
 
@@ -155,7 +156,7 @@ class Recalibrated(NamedTuple):
     (:class:`crowdgp.inference.motion_gp.recalibrated_predictor.RecalibratedPredictor`) around the predictions
     of ``base``; variants with the same ``base`` share its rollouts (same PRNG keys)."""
 
-    base: ResidualOptions | FullBayes
+    base: MotionGPOptions | FullBayes
     options: RecalibrationOptions
 
 
@@ -335,7 +336,7 @@ def summarise(scores: FoldScores, config: Config, name: str) -> list[dict]:
 
 
 def run_ablation(scene: Scene, config: Config,
-                 variants: dict[str, ResidualOptions | FullBayes | int], *,
+                 variants: dict[str, MotionGPOptions | FullBayes | int], *,
                  num_folds: int = 2, stride: int = 1, log=print) -> list[dict]:
     """Every variant on every fold; an ``int`` variant is :class:`SmoothedCV` of that window, a
     :class:`FullBayes` one samples its motion prior with NUTS (posterior predictive with the
@@ -389,7 +390,7 @@ def run_ablation(scene: Scene, config: Config,
                 method = "crowdgp_nuts" if full_bayes else "crowdgp"
                 if recal is not None:
                     method += "_cal"
-                pred = ResidualPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
+                pred = MotionGPPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
                                          name=method)
                 if recal is not None:
                     pkey = ("rollouts", k, method, adjustment, opts)
@@ -453,7 +454,7 @@ class _Recording:
         return pred
 
 
-def final_test(scene: Scene, config: Config, opts: ResidualOptions | None = None):
+def final_test(scene: Scene, config: Config, opts: MotionGPOptions | None = None):
     """The one run on the test part: table rows, paired intervals, coverage (module docstring).
 
     Returns ``(table, paired, coverage, evaluations)``: ``paired[(protocol, metric, H, units)] =
@@ -651,32 +652,32 @@ def final_markdown(table, paired: dict, coverage: dict, config: Config) -> str:
 
 DEFAULT_VARIANTS = {
     "smoothed_cv_3 (no model)": 3,
-    "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)": ResidualOptions(gp_gain=0.0),
-    "- per-agent pooling": ResidualOptions(motion_pool=False, gp_gain=0.0),
-    "- pooling - speed scaling": ResidualOptions(motion_pool=False, motion_speed=False, gp_gain=0.0),
-    "+ speed-scaled observation noise": ResidualOptions(motion_speed_noise=True, gp_gain=0.0),
-    "history L=4": ResidualOptions(history_steps=4, gp_gain=0.0),
-    "history L=16": ResidualOptions(history_steps=16, gp_gain=0.0),
-    "crowdgp default: motion prior + GP correction x0.25": ResidualOptions(),
-    "+ GP correction x0.125": ResidualOptions(gp_gain=0.125),
-    "+ GP correction x0.375": ResidualOptions(gp_gain=0.375),
-    "+ GP correction x0.5": ResidualOptions(gp_gain=0.5),
-    "+ GP correction x1": ResidualOptions(gp_gain=1.0),
-    "first attempt (recent mean + GP draw)": ResidualOptions(motion=False),
-    "crowdgp default + full Bayes (NUTS motion prior)": FullBayes(ResidualOptions()),
-    "crowdgp default + full Bayes (curvature-adjusted)": FullBayes(ResidualOptions(), "curvature"),
+    "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)": MotionGPOptions(gp_gain=0.0),
+    "- per-agent pooling": MotionGPOptions(motion_pool=False, gp_gain=0.0),
+    "- pooling - speed scaling": MotionGPOptions(motion_pool=False, motion_speed=False, gp_gain=0.0),
+    "+ speed-scaled observation noise": MotionGPOptions(motion_speed_noise=True, gp_gain=0.0),
+    "history L=4": MotionGPOptions(history_steps=4, gp_gain=0.0),
+    "history L=16": MotionGPOptions(history_steps=16, gp_gain=0.0),
+    "crowdgp default: motion prior + GP correction x0.25": MotionGPOptions(),
+    "+ GP correction x0.125": MotionGPOptions(gp_gain=0.125),
+    "+ GP correction x0.375": MotionGPOptions(gp_gain=0.375),
+    "+ GP correction x0.5": MotionGPOptions(gp_gain=0.5),
+    "+ GP correction x1": MotionGPOptions(gp_gain=1.0),
+    "first attempt (recent mean + GP draw)": MotionGPOptions(motion=False),
+    "crowdgp default + full Bayes (NUTS motion prior)": FullBayes(MotionGPOptions()),
+    "crowdgp default + full Bayes (curvature-adjusted)": FullBayes(MotionGPOptions(), "curvature"),
     **{f"crowdgp default + recalibration n0={n0:g}{'' if chain else ' unchained'}":
-       Recalibrated(ResidualOptions(), RecalibrationOptions(n0, chain=chain))
+       Recalibrated(MotionGPOptions(), RecalibrationOptions(n0, chain=chain))
        for n0 in (3, 10, 30, 100) for chain in (True, False)},
     "crowdgp default + recalibration n0=10 lookback=20 (chained)":
-        Recalibrated(ResidualOptions(), RecalibrationOptions(10, 20, chain=True)),
+        Recalibrated(MotionGPOptions(), RecalibrationOptions(10, 20, chain=True)),
     **{f"crowdgp default + recalibration n0={n0:g} full history{'' if chain else ' unchained'}":
-       Recalibrated(ResidualOptions(), RecalibrationOptions(n0, chain=chain, min_history=8))
+       Recalibrated(MotionGPOptions(), RecalibrationOptions(n0, chain=chain, min_history=8))
        for n0 in (3, 10, 30) for chain in (True, False)},
     "motion prior only + recalibration (default: n0=10 unchained)":
-        Recalibrated(ResidualOptions(gp_gain=0.0), RecalibrationOptions()),
+        Recalibrated(MotionGPOptions(gp_gain=0.0), RecalibrationOptions()),
     "full Bayes + recalibration (default: n0=10 unchained)":
-        Recalibrated(FullBayes(ResidualOptions()), RecalibrationOptions()),
+        Recalibrated(FullBayes(MotionGPOptions()), RecalibrationOptions()),
 }
 
 

@@ -214,7 +214,7 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior, save_motion_posterior
     from crowdgp.inference.motion_gp.predictor import fit_motion_nuts_on
     from crowdgp.models.features import train_split
-    from crowdgp.models.motion_gp.correction import ResidualOptions
+    from crowdgp.models.motion_gp.options import MotionGPOptions
     from crowdgp.scene import sha256_file
 
     target = out / "motion_posterior.nc"
@@ -222,7 +222,8 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     def sample() -> dict:
         split = train_split(scene, config.num_train)
         _, post = stages.run("motion nuts", fit_motion_nuts_on, scene, split.train_ids,
-                             ResidualOptions(), config, split.test_start_frame, progress=progress)
+                             MotionGPOptions.from_config(config), config, split.test_start_frame,
+                             progress=progress)
         save_motion_posterior(target, post.tree, config, scene.data_hash)
         return {"wall_seconds": post.seconds}
 

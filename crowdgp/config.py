@@ -16,6 +16,7 @@ import math
 from typing import Any
 
 from crowdgp.errors import ConfigError
+from crowdgp.models.motion_gp.options import MotionGPOptions, RecalibrationOptions, config_fields
 
 MEAN_FUNCTIONS = ("zero", "constant")
 PRIOR_MODES = ("flat", "weak")
@@ -24,6 +25,9 @@ IGP_POINT = ("map", "weighted_mean")
 
 #: Original archive of the BIWI Walking Pedestrians dataset (ETH Computer Vision Lab).
 DEFAULT_FETCH_URL = "http://www.vision.ee.ethz.ch/datasets_extra/ewap_dataset_full.tgz"
+
+
+_MG, _RC = MotionGPOptions(), RecalibrationOptions()  # the defaults of crowdgp's model options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +104,47 @@ class Config:
     igp_heading_steps: int = 5
     igp_point: str = "map"
 
+    # --- crowdgp's model (beyond the paper; models/motion_gp/options.py documents each) --------
+    #: K, steps averaged into the mean velocity (fold ADE: K = 3 best)
+    motion_gp_velocity_window: int = _MG.velocity_window
+    #: the GP's target: "residual" (v_s - u_s) or "velocity" (v_s)
+    motion_gp_target: str = _MG.target
+    #: grids and targets in the agent's heading frame (else image axes)
+    motion_gp_heading_frame: bool = _MG.heading_frame
+    #: which blocks enter the GP input (speed stays on when the other two are off)
+    motion_gp_use_grid: bool = _MG.use_grid
+    motion_gp_use_goal: bool = _MG.use_goal
+    motion_gp_use_speed: bool = _MG.use_speed
+    #: "per_sample" (each Monte Carlo sample its own grid) or "mean" (the paper's line 8)
+    motion_gp_grid_mode: str = _MG.grid_mode
+    #: DTC inducing inputs (k-means centres of the training inputs)
+    motion_gp_num_inducing: int = _MG.num_inducing
+    #: multiplies the GP's predictive standard deviation in the rollout
+    motion_gp_noise_scale: float = _MG.noise_scale
+    #: latest own observed pairs used for goal inference
+    motion_gp_goal_pairs: int = _MG.goal_pairs
+    #: added to K_ZZ's diagonal (px^2/step^2)
+    motion_gp_jitter: float = _MG.jitter
+    #: the rollout's dynamics are the damped-velocity motion prior (else recent mean + GP draw)
+    motion_gp_motion: bool = _MG.motion
+    #: L, observed positions the motion prior's Kalman filter reads
+    motion_gp_history_steps: int = _MG.history_steps
+    #: the prior's innovations scale with the speed (kappa); per-agent pooled variance
+    #: multipliers; observation noise scaling with the speed (kappa_r)
+    motion_gp_motion_speed: bool = _MG.motion_speed
+    motion_gp_motion_pool: bool = _MG.motion_pool
+    motion_gp_motion_speed_noise: bool = _MG.motion_speed_noise
+    #: beta, the multiplier of the GP correction (0: the motion prior alone; 0.25 chosen on the
+    #: training folds)
+    motion_gp_gp_gain: float = _MG.gp_gain
+    #: crowdgp_cal: n0, pseudo-windows of the Dirichlet-process prior map (10 on the folds)
+    recalibration_prior_count: float = _RC.prior_count
+    #: steps back from t within which a past window's truth must have been observed
+    recalibration_lookback: int = _RC.lookback
+    #: each step's prior map is the previous step's (off on the folds: it over-corrects)
+    recalibration_chain: bool = _RC.chain
+    #: a past window counts when its history holds at least this many positions
+    recalibration_min_history: int = _RC.min_history
     # --- evaluation protocol (Sec. V) ---------------------------------------------------------
     scenario_size: int = 11
     num_scenarios: int = 5
@@ -156,6 +201,13 @@ class Config:
         _positive_int("full_frame_stride", self.full_frame_stride)
         _positive("collision_radius_m", self.collision_radius_m)
         _positive_int("bootstrap_samples", self.bootstrap_samples)
+        for key, (_, field) in config_fields().items():
+            _typed(key, getattr(self, key), field.type)
+        for options in (MotionGPOptions, RecalibrationOptions):
+            try:
+                options.from_config(self)
+            except ValueError as exc:
+                raise ConfigError(f"{options.prefix}*: {exc}") from None
 
     @property
     def cell_px(self) -> float:
@@ -221,6 +273,17 @@ def quick_config() -> Config:
 
 def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
+
+
+def _typed(name: str, value: Any, kind: str) -> None:
+    """``value`` is of the annotated ``kind`` (``"bool"``, ``"int"``, ``"float"`` or ``"str"``;
+    a bool is not an int, an int is a float)."""
+    ok = {"bool": isinstance(value, bool),
+          "int": isinstance(value, int) and not isinstance(value, bool),
+          "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+          "str": isinstance(value, str)}[kind]
+    if not ok:
+        raise ConfigError(f"{name} must be a {kind}, got {value!r}")
 
 
 def _positive(name: str, value: float) -> None:

@@ -115,3 +115,49 @@ def test_from_json_validates():
     d["grid_size"] = 0
     with pytest.raises(ConfigError, match="grid_size"):
         Config.from_json(json.dumps(d))
+
+
+# --- crowdgp's model options: flat prefixed keys of Config -----------------------------------------
+
+
+def test_every_model_option_is_a_config_key_with_its_default():
+    from crowdgp.models.motion_gp.options import MotionGPOptions, RecalibrationOptions, config_fields
+
+    c = Config()
+    keys = config_fields()
+    assert len(keys) == len(dataclasses.fields(MotionGPOptions)) + len(dataclasses.fields(RecalibrationOptions))
+    for key, (cls, field) in keys.items():
+        assert getattr(c, key) == field.default, key
+        assert key in c.to_dict()
+    assert MotionGPOptions.from_config(c) == MotionGPOptions()
+    assert RecalibrationOptions.from_config(c) == RecalibrationOptions()
+
+
+def test_model_options_follow_the_config():
+    from crowdgp.models.motion_gp.options import MotionGPOptions, RecalibrationOptions
+
+    c = Config().replace(motion_gp_gp_gain=0.5, motion_gp_grid_mode="mean", recalibration_prior_count=3.0)
+    assert MotionGPOptions.from_config(c) == MotionGPOptions(gp_gain=0.5, grid_mode="mean")
+    assert RecalibrationOptions.from_config(c) == RecalibrationOptions(prior_count=3.0)
+    assert Config.from_json(c.to_json()) == c
+
+
+@pytest.mark.parametrize("key, value", [
+    ("motion_gp_gp_gain", -0.1), ("motion_gp_history_steps", 1), ("motion_gp_target", "speed"),
+    ("motion_gp_grid_mode", "frozen"), ("motion_gp_num_inducing", 0), ("motion_gp_motion", "yes"),
+    ("motion_gp_velocity_window", 2.5), ("motion_gp_use_grid", 1), ("recalibration_prior_count", 0.0),
+    ("recalibration_lookback", 0), ("recalibration_min_history", 1), ("recalibration_chain", "no"),
+])
+def test_invalid_model_options_name_the_key(key, value):
+    prefix = key.split("_")[0]
+    with pytest.raises(ConfigError, match=prefix):
+        Config().replace(**{key: value})
+
+
+def test_model_options_are_set_from_the_command_line():
+    from crowdgp.cli import build_parser, _load_config
+
+    args = build_parser().parse_args(["reproduce", "--set", "motion_gp_gp_gain=0.5",
+                                      "--set", "recalibration_chain=true"])
+    c = _load_config(args)
+    assert c.motion_gp_gp_gain == 0.5 and c.recalibration_chain is True

@@ -209,10 +209,10 @@ def test_simulate_motion_draws_gives_each_block_its_draw():
         simulate_motion,
         simulate_motion_draws,
     )
-    from crowdgp.models.motion_gp.correction import ResidualOptions
+    from crowdgp.models.motion_gp.options import MotionGPOptions
     from test_residual import _crowd, _hist, _mp
 
-    opts = ResidualOptions(history_steps=6, velocity_window=2, gp_gain=0.0)
+    opts = MotionGPOptions(history_steps=6, velocity_window=2, gp_gain=0.0)
     crowd = _crowd(_hist())
     feats = residual_features(crowd, opts)
     mf = motion_features(crowd, opts, feats.current.shape[0])
@@ -230,19 +230,19 @@ def test_simulate_motion_draws_gives_each_block_its_draw():
 
 def test_predictor_with_draws(posterior):
     from crowdgp.inference.motion_gp.prior_fit import MotionFit
-    from crowdgp.inference.motion_gp.predictor import ResidualPredictor
-    from crowdgp.models.motion_gp.correction import ResidualOptions
+    from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
+    from crowdgp.models.motion_gp.options import MotionGPOptions
     from test_residual import CFG, _crowd, _hist
 
-    opts = ResidualOptions(history_steps=6, gp_gain=0.0)
+    opts = MotionGPOptions(history_steps=6, gp_gain=0.0)
     draws = rmn.posterior_draws(posterior.tree, 4)
     map_params = jax.tree.map(lambda a: a[0], draws)
-    pred = ResidualPredictor(None, CFG, motion=MotionFit(map_params, 0.0, True, 1), opts=opts,
+    pred = MotionGPPredictor(None, CFG, motion=MotionFit(map_params, 0.0, True, 1), opts=opts,
                              name="crowdgp_nuts", motion_draws=draws)
     p = pred.predict(_crowd(_hist()), 5, jax.random.PRNGKey(0))
     assert p.samples_px.shape == (CFG.num_samples, 5, 3, 2) and np.all(np.isfinite(p.samples_px))
     with pytest.raises(ValueError, match="motion_draws need opts.motion"):
-        ResidualPredictor(None, CFG, motion=None, opts=ResidualOptions(motion=False),
+        MotionGPPredictor(None, CFG, motion=None, opts=MotionGPOptions(motion=False),
                           motion_draws=draws)
 
 

@@ -13,12 +13,12 @@ import scenes
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.motion_gp.recalibrated_predictor import (
     RecalibratedPredictor,
-    RecalibrationOptions,
     past_levels,
     past_windows,
 )
+from crowdgp.models.motion_gp.options import RecalibrationOptions
 from crowdgp.inference.motion_gp.prior_fit import fit_motion, motion_windows
-from crowdgp.inference.motion_gp.predictor import ResidualPredictor
+from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
 from crowdgp.models.motion_gp.recalibration import (
     LEVEL_GRID,
     calibration_cdf,
@@ -30,7 +30,7 @@ from crowdgp.models.motion_gp.recalibration import (
     recalibrate,
     recalibrate_step,
 )
-from crowdgp.models.motion_gp.correction import ResidualOptions
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import window_moments
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -170,7 +170,7 @@ def wobbly(tmp_path_factory):
 
     tracks, starts = _wobbly_tracks(num=6, length=30)
     scene = read_scene(scenes.write_scene(tmp_path_factory.mktemp("wobbly_cal"), tracks, starts))
-    opts = ResidualOptions(gp_gain=0.0)
+    opts = MotionGPOptions(gp_gain=0.0)
     w = motion_windows(scene, scene.ped_ids, history_steps=opts.history_steps,
                        velocity_window=opts.velocity_window, horizon=5)
     return scene, opts, fit_motion(w)
@@ -222,7 +222,7 @@ def test_past_levels_are_the_closed_form_levels_within_the_lookback(wobbly):
 
 def test_recalibrated_predictor_keeps_the_point_prediction(wobbly):
     scene, opts, fit = wobbly
-    base = ResidualPredictor(None, Config(num_samples=24), motion=fit, opts=opts)
+    base = MotionGPPredictor(None, Config(num_samples=24), motion=fit, opts=opts)
     cal = RecalibratedPredictor(base, RecalibrationOptions(10.0, 20), name="crowdgp_cal")
     t = int(scene.frames[len(scene.frames) // 2])
     crowd = observe_crowd(scene, t)
@@ -233,4 +233,4 @@ def test_recalibrated_predictor_keeps_the_point_prediction(wobbly):
     assert b.samples_px.shape == a.samples_px.shape and np.isfinite(b.samples_px).all()
     assert not np.allclose(a.samples_px, b.samples_px)  # the spread did move
     with pytest.raises(ValueError, match="motion prior"):
-        RecalibratedPredictor(SimpleNamespace(motion=None, opts=opts), name="x")
+        RecalibratedPredictor(SimpleNamespace(motion=None, opts=opts), RecalibrationOptions(), name="x")

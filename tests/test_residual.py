@@ -15,14 +15,13 @@ from scipy.stats import lognorm, multivariate_normal, norm
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.motion_gp.correction_fit import ResidualPairs, fit_residual, mean_velocity
-from crowdgp.inference.motion_gp.predictor import ResidualPredictor
+from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
 from crowdgp.inference.motion_gp.rollout import residual_features, simulate_residual
 from crowdgp.models import kernels
 from crowdgp.models.motion_gp.correction import (
     PRIOR_LOC,
     PRIOR_SCALE,
     MEAN_PRIOR_SCALE,
-    ResidualOptions,
     dtc_precompute,
     dtc_predict_one,
     heading_grid,
@@ -32,6 +31,7 @@ from crowdgp.models.motion_gp.correction import (
     velocity_of,
     heading,
 )
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.analysis.ablation import gaussian_hdr_inside
 
 CFG = Config(num_samples=8, grid_size=2, window_px=40.0)
@@ -103,7 +103,7 @@ def test_heading_grid_ahead_and_left_right():
     # n = (-1, 0): (-5, 10) is +5 along n (a = 1), +10 along h (b = 1): index 3;
     # (5, -10) is a = 0, b = 0: index 0. In image axes the two would be cells 2 and 1.
     assert g.tolist() == [1.0, 0.0, 0.0, 1.0]
-    opts = ResidualOptions()
+    opts = MotionGPOptions()
     v = jnp.array([1.0, 6.0])
     np.testing.assert_allclose(velocity_of(target_of(v, u, h, n, opts), u, h, n, opts), v)
 
@@ -128,7 +128,7 @@ def _crowd(hist, robot=None, robot_goal=None):
 @pytest.fixture(scope="module")
 def small_fit():
     rng = np.random.default_rng(3)
-    opts = ResidualOptions(num_inducing=8, motion=False)  # the first attempt's rollout
+    opts = MotionGPOptions(num_inducing=8, motion=False)  # the first attempt's rollout
     d = opts.input_dim(CFG.num_cells)
     x = np.abs(rng.normal(size=(40, d)))
     y = rng.normal(scale=0.5, size=(40, 2))
@@ -146,7 +146,7 @@ def _hist():
 
 
 def test_rollout_shapes_key_and_robot_goal(small_fit):
-    pred = ResidualPredictor(small_fit, CFG)
+    pred = MotionGPPredictor(small_fit, CFG)
     crowd = _crowd(_hist(), robot=1, robot_goal=1)
     p1 = pred.predict(crowd, 5, jax.random.PRNGKey(0))
     p2 = pred.predict(crowd, 5, jax.random.PRNGKey(0))
@@ -162,7 +162,7 @@ def test_rollout_shapes_key_and_robot_goal(small_fit):
 
 
 def test_no_peek_and_velocity_window():
-    opts = ResidualOptions(velocity_window=2)
+    opts = MotionGPOptions(velocity_window=2)
     hist = _hist()
     f = residual_features(_crowd(hist), opts)
     np.testing.assert_allclose(f.steps[0], [[5, 0], [5, 0]])
@@ -318,7 +318,7 @@ def test_frame_of_history_heading_and_padding():
 def test_motion_rollout_mean_and_variance_are_closed_form():
     """gp_gain = 0: the antithetic sample mean is the predictive mean exactly, the sample variance
     approaches the predictive variance (rotated into the image), and the key decides the draw."""
-    opts = ResidualOptions(history_steps=6, velocity_window=2)
+    opts = MotionGPOptions(history_steps=6, velocity_window=2)
     params = _mp(kappa=0.4, pool=2.0, kappa_r=0.3)
     crowd = _crowd(_hist())
     feats = residual_features(crowd, opts)
@@ -344,14 +344,14 @@ def test_motion_predictor_with_gp_correction(small_fit):
     opts = dataclasses.replace(small_fit.opts, motion=True, gp_gain=0.5, history_steps=4)
     from crowdgp.inference.motion_gp.prior_fit import MotionFit
 
-    pred = ResidualPredictor(small_fit, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
+    pred = MotionGPPredictor(small_fit, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
     crowd = _crowd(_hist(), robot=1, robot_goal=1)
     p = pred.predict(crowd, 5, jax.random.PRNGKey(0))
     assert p.samples_px.shape == (8, 5, 3, 2) and np.all(np.isfinite(p.samples_px))
     np.testing.assert_allclose(p.goal_posterior[1], [0.0, 1.0], atol=1e-12)
-    off = ResidualPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1),
+    off = MotionGPPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1),
                             opts=dataclasses.replace(opts, gp_gain=0.0))
     q = off.predict(crowd, 5, jax.random.PRNGKey(0))
     assert not np.allclose(p.mean_px, q.mean_px)  # the correction moves the prediction
     with pytest.raises(ValueError, match="GP fit is needed"):
-        ResidualPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)
+        MotionGPPredictor(None, CFG, motion=MotionFit(_mp(), 0.0, True, 1), opts=opts)

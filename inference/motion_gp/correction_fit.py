@@ -30,12 +30,12 @@ from crowdgp.models.features import true_goals
 from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
     GPHyper,
-    ResidualOptions,
     agent_input,
     dtc_precompute,
     residual_model,
     target_of,
 )
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.scene import Scene
 
 
@@ -57,7 +57,7 @@ class ResidualFit(NamedTuple):
         goal_counts: ``(G,)`` training pedestrians per true goal (not used by the predictor).
     """
 
-    opts: ResidualOptions
+    opts: MotionGPOptions
     predictor: DTCPredictor
     objective: float
     converged: bool
@@ -77,7 +77,7 @@ def mean_velocity(vel: NDArray, window: int) -> NDArray:
     return (c[idx] - c[lo]) / (idx - lo)[:, None]
 
 
-def residual_pairs(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: ResidualOptions,
+def residual_pairs(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: MotionGPOptions,
                    config: Config, frame_stop: int | None = None) -> ResidualPairs:
     """Pairs of ``ped_ids`` with neighbours from ``universe_ids`` (module docstring)."""
     goals = true_goals(scene, np.asarray(ped_ids), config.goal_heading_steps)
@@ -148,7 +148,7 @@ def _neg_log_joint(u, x, y, z, jitter):
 _value_and_grad = jax.jit(jax.value_and_grad(_neg_log_joint), static_argnames=("jitter",))
 
 
-def fit_residual(pairs: ResidualPairs, opts: ResidualOptions, config: Config,
+def fit_residual(pairs: ResidualPairs, opts: MotionGPOptions, config: Config,
                  goal_counts: NDArray | None = None) -> ResidualFit:
     """MAP hyperparameters of both GPs and the DTC predictive (module docstring)."""
     x, y = jnp.asarray(pairs.x), jnp.asarray(pairs.y)
@@ -177,7 +177,7 @@ def fit_residual(pairs: ResidualPairs, opts: ResidualOptions, config: Config,
     return ResidualFit(opts, pred, -float(res.fun), bool(res.success), len(pairs.y), counts)
 
 
-def fit_on(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: ResidualOptions,
+def fit_on(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: MotionGPOptions,
            config: Config, frame_stop: int | None = None) -> ResidualFit:
     """Pairs of ``ped_ids`` and the fit, in one call."""
     pairs = residual_pairs(scene, ped_ids, universe_ids, opts, config, frame_stop)

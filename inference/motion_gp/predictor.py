@@ -25,7 +25,7 @@ from crowdgp.inference.motion_gp.rollout import (
     simulate_residual,
 )
 from crowdgp.models.features import Split
-from crowdgp.models.motion_gp.correction import ResidualOptions
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams
 from crowdgp.scene import Scene
 
@@ -34,7 +34,7 @@ from crowdgp.scene import Scene
 MOTION_WINDOW_STRIDE = 2
 
 
-class ResidualPredictor:
+class MotionGPPredictor:
     """crowdgp with joint Monte Carlo rollouts (MAP, or full Bayes with ``motion_draws``).
 
     Args:
@@ -50,15 +50,15 @@ class ResidualPredictor:
     horizon_independent = True  # the first H steps of a rollout do not depend on H
 
     def __init__(self, fit: ResidualFit | None, config: Config, *, motion: MotionFit | None = None,
-                 opts: ResidualOptions | None = None, name: str = "crowdgp",
+                 opts: MotionGPOptions | None = None, name: str = "crowdgp",
                  motion_draws: MotionParams | None = None):
         self.opts = opts if opts is not None else fit.opts
         if motion_draws is not None and not self.opts.motion:
-            raise ValueError("ResidualPredictor: motion_draws need opts.motion")
+            raise ValueError("MotionGPPredictor: motion_draws need opts.motion")
         if self.opts.motion and motion is None:
-            raise ValueError("ResidualPredictor: opts.motion needs a motion fit")
+            raise ValueError("MotionGPPredictor: opts.motion needs a motion fit")
         if fit is None and (not self.opts.motion or self.opts.gp_gain > 0):
-            raise ValueError("ResidualPredictor: the GP fit is needed (motion off or gp_gain > 0)")
+            raise ValueError("MotionGPPredictor: the GP fit is needed (motion off or gp_gain > 0)")
         self.fit = fit
         self.motion = motion
         self.config = config
@@ -87,7 +87,7 @@ class ResidualPredictor:
         return Prediction(samples.mean(axis=0), samples, np.asarray(out.goal_posterior)[:n])
 
 
-def fit_motion_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+def fit_motion_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Config,
                   frame_stop: int | None = None) -> MotionFit:
     """The motion prior's windows of ``ped_ids`` (horizon ``config.max_horizon``) and its MAP."""
     w = motion_windows_on(scene, ped_ids, opts, config, frame_stop)
@@ -96,19 +96,19 @@ def fit_motion_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
 
 
 @register("crowdgp")
-def build(scene: Scene, split: Split, config: Config, *, opts: ResidualOptions | None = None,
-          fit: ResidualFit | None = None, motion: MotionFit | None = None) -> ResidualPredictor:
+def build(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
+          fit: ResidualFit | None = None, motion: MotionFit | None = None) -> MotionGPPredictor:
     """Fit on ``split.train_ids`` (frames before ``split.test_start_frame``) unless fits are given."""
-    opts = ResidualOptions() if opts is None else opts
+    opts = MotionGPOptions.from_config(config) if opts is None else opts
     needs_gp = not opts.motion or opts.gp_gain > 0
     if fit is None and needs_gp:
         fit = fit_on(scene, split.train_ids, split.train_ids, opts, config, split.test_start_frame)
     if motion is None and opts.motion:
         motion = fit_motion_on(scene, split.train_ids, opts, config, split.test_start_frame)
-    return ResidualPredictor(fit, config, motion=motion, opts=opts)
+    return MotionGPPredictor(fit, config, motion=motion, opts=opts)
 
 
-def motion_windows_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+def motion_windows_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Config,
                       frame_stop: int | None = None):
     """The motion prior's training windows of ``ped_ids`` (what :func:`fit_motion_on` fits)."""
     return motion_windows(scene, ped_ids, history_steps=opts.history_steps,
@@ -117,7 +117,7 @@ def motion_windows_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Conf
                           heading_frame=opts.heading_frame)
 
 
-def motion_flags(opts: ResidualOptions):
+def motion_flags(opts: MotionGPOptions):
     """The motion model's site flags of ``opts``."""
     from crowdgp.inference.motion_gp.prior_nuts import MotionFlags
 
@@ -128,7 +128,7 @@ def motion_flags(opts: ResidualOptions):
 MOTION_ADJUSTMENT = "magnitude"
 
 
-def fit_motion_nuts_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Config,
+def fit_motion_nuts_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Config,
                        frame_stop: int | None = None, *, motion: MotionFit | None = None,
                        adjustment: str = MOTION_ADJUSTMENT, progress: bool = False):
     """NUTS of the motion prior on ``ped_ids``' windows (:mod:`~crowdgp.inference.motion_gp.prior_nuts`),
@@ -155,9 +155,9 @@ def fit_motion_nuts_on(scene: Scene, ped_ids, opts: ResidualOptions, config: Con
 
 
 @register("crowdgp_nuts")
-def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOptions | None = None,
+def build_nuts(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
                fit: ResidualFit | None = None, motion: MotionFit | None = None,
-               motion_posterior=None) -> ResidualPredictor:
+               motion_posterior=None) -> MotionGPPredictor:
     """crowdgp with the motion prior's NUTS posterior (GP correction at its MAP).
 
     Args:
@@ -183,5 +183,5 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: ResidualOpti
 
         tree = load_motion_posterior(tree)
         check_data_hash(motion_posterior, tree.attrs.get("data_sha256"), scene.data_hash)
-    return ResidualPredictor(base.fit, config, motion=base.motion, opts=base.opts,
+    return MotionGPPredictor(base.fit, config, motion=base.motion, opts=base.opts,
                              name="crowdgp_nuts", motion_draws=prediction_draws(tree, config))

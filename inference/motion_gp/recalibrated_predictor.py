@@ -20,7 +20,6 @@ point prediction is the wrapped method's, so ADE / FDE are unchanged; only the s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -36,39 +35,10 @@ from crowdgp.inference.motion_gp.prior_fit import MotionWindows
 from crowdgp.inference.motion_gp.rollout import motion_features
 from crowdgp.models.features import Split
 from crowdgp.models.motion_gp.recalibration import calibration_cdfs, gaussian_level, recalibrate
-from crowdgp.models.motion_gp.correction import MIN_SPEED, ResidualOptions
+from crowdgp.models.motion_gp.correction import MIN_SPEED
+from crowdgp.models.motion_gp.options import MotionGPOptions, RecalibrationOptions
 from crowdgp.models.motion_gp.prior import MotionParams, window_moments
 from crowdgp.scene import Scene
-
-
-@dataclass(frozen=True)
-class RecalibrationOptions:
-    """Settings of the online recalibration (defaults chosen on the training folds,
-    :mod:`crowdgp.analysis.ablation`).
-
-    Attributes:
-        prior_count: ``n0``, pseudo-windows of the prior map (the Dirichlet process's
-            concentration, :func:`crowdgp.models.motion_gp.recalibration.calibration_cdf`).
-        lookback: steps back from ``t`` within which a window's truth must have been observed.
-        chain: each step's prior is the previous step's map (else "calibrated" at every step,
-            :func:`crowdgp.models.motion_gp.recalibration.calibration_cdfs`).
-        min_history: a window counts only when its history holds at least this many observed
-            positions (the filter reads at most ``ResidualOptions.history_steps``): the early
-            windows of a track have a wide velocity prior, unlike the predictions made later.
-    """
-
-    prior_count: float = 10.0
-    lookback: int = 200
-    chain: bool = False
-    min_history: int = 2
-
-    def __post_init__(self) -> None:
-        if not self.prior_count > 0:
-            raise ValueError(f"prior_count must be > 0, got {self.prior_count!r}")
-        if int(self.lookback) != self.lookback or self.lookback < 1:
-            raise ValueError(f"lookback must be an integer >= 1, got {self.lookback!r}")
-        if int(self.min_history) != self.min_history or self.min_history < 2:
-            raise ValueError(f"min_history must be an integer >= 2, got {self.min_history!r}")
 
 
 def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
@@ -77,7 +47,7 @@ def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
 
 
-def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: ResidualOptions,
+def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: MotionGPOptions,
                 horizon: int) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """The windows of one observed run ``z (m, 2)`` px ending at the positions ``ends (W,)``
     (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.inference.motion_gp.prior_fit.frame_of_history`
@@ -108,7 +78,7 @@ def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: ResidualO
     return frame(hist_idx, hist_mask), hist_mask, speed, frame(fut_idx, future_mask), future_mask
 
 
-def past_windows(crowd: Crowd, opts: ResidualOptions, horizon: int,
+def past_windows(crowd: Crowd, opts: MotionGPOptions, horizon: int,
                  lookback: int) -> tuple[MotionWindows, NDArray[np.int64]]:
     """The crowd's windows with a truth observed in the last ``lookback`` steps (module docstring).
 
@@ -153,7 +123,7 @@ def _reference_variances(params: MotionParams, hist, hist_mask, speed, horizon: 
     return jax.vmap(lambda h, m, s: window_moments(params, h, m, s, horizon)[1])(hist, hist_mask, speed)
 
 
-def past_levels(params: MotionParams, crowd: Crowd, opts: ResidualOptions, horizon: int,
+def past_levels(params: MotionParams, crowd: Crowd, opts: MotionGPOptions, horizon: int,
                 lookback: int, min_history: int = 2) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``(levels, weights)``, each ``(H, W)``: step ``k``'s past levels and their 0/1 weights
     (observed truth within the lookback, at least ``min_history`` observed history positions;
@@ -181,18 +151,18 @@ class RecalibratedPredictor:
     """A crowdgp predictor whose samples are recalibrated online (module docstring).
 
     Args:
-        base: the wrapped :class:`~crowdgp.inference.motion_gp.predictor.ResidualPredictor`
+        base: the wrapped :class:`~crowdgp.inference.motion_gp.predictor.MotionGPPredictor`
             (its ``motion`` MAP is the reference predictive).
         options: :class:`RecalibrationOptions`. name: the method's name.
     """
 
     horizon_independent = True  # the base is, and each step's map depends only on the past
 
-    def __init__(self, base, options: RecalibrationOptions | None = None, *, name: str):
+    def __init__(self, base, options: RecalibrationOptions, *, name: str):
         if base.motion is None or not base.opts.motion:
             raise ValueError("RecalibratedPredictor: the base needs the motion prior (opts.motion)")
         self.base = base
-        self.options = RecalibrationOptions() if options is None else options
+        self.options = options
         self.name = name
 
     def predict(self, crowd: Crowd, horizon: int, key) -> Prediction:
@@ -215,9 +185,11 @@ class RecalibratedPredictor:
 @register("crowdgp_cal")
 def build_cal(scene: Scene, split: Split, config: Config, *, options: RecalibrationOptions | None = None,
               **kw) -> RecalibratedPredictor:
-    """``crowdgp`` (MAP) with online recalibration."""
+    """``crowdgp`` (MAP) with online recalibration (``options``: default the config's
+    ``recalibration_*`` keys)."""
     from crowdgp.inference.motion_gp.predictor import build
 
+    options = RecalibrationOptions.from_config(config) if options is None else options
     return RecalibratedPredictor(build(scene, split, config, **kw), options, name="crowdgp_cal")
 
 
@@ -227,5 +199,6 @@ def build_nuts_cal(scene: Scene, split: Split, config: Config, *,
     """``crowdgp_nuts`` (the motion prior's posterior predictive) with online recalibration."""
     from crowdgp.inference.motion_gp.predictor import build_nuts
 
+    options = RecalibrationOptions.from_config(config) if options is None else options
     return RecalibratedPredictor(build_nuts(scene, split, config, **kw), options,
                                  name="crowdgp_nuts_cal")

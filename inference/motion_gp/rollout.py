@@ -18,7 +18,7 @@ frame, grid of each agent from the *simulated positions of the same sample* (``"
 their mean over samples (``"mean"``, the paper's line 8), ``y ~ N(mu, noise_scale^2 (var +
 sigma_n^2))``, ``v = u + R y``, ``z <- z + v``. All agents and samples in one ``vmap``; steps in a
 ``lax.scan``; jitted, padded shapes (agents to a power of two, pairs to ``goal_pairs``).
-That is the first attempt's rollout (``ResidualOptions(motion=False)``).
+That is the first attempt's rollout (``MotionGPOptions(motion=False)``).
 
 The default rollout (:func:`simulate_motion`, ``opts.motion``): each agent's state of the motion
 prior (:mod:`crowdgp.models.motion_gp.prior`) is drawn from the Kalman-filtered posterior of its
@@ -45,7 +45,6 @@ from crowdgp.inference.motion_gp.correction_fit import mean_velocity
 from crowdgp.inference.motion_gp.prior_fit import frame_of_history
 from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
-    ResidualOptions,
     assemble_input,
     dtc_predict,
     dtc_predict_one,
@@ -54,6 +53,7 @@ from crowdgp.models.motion_gp.correction import (
     target_of,
     velocity_of,
 )
+from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams, filter_history
 
 
@@ -84,7 +84,7 @@ class ResidualFeatures(NamedTuple):
     num_agents: int
 
 
-def residual_features(crowd: Crowd, opts: ResidualOptions, min_agents: int = 4) -> ResidualFeatures:
+def residual_features(crowd: Crowd, opts: MotionGPOptions, min_agents: int = 4) -> ResidualFeatures:
     """Everything the rollout reads from ``crowd`` (module docstring)."""
     n, t_len, _ = crowd.history_px.shape
     k, p = opts.velocity_window, opts.goal_pairs
@@ -145,7 +145,7 @@ def _log_normal(y, mu, var):
     return -0.5 * (jnp.log(2 * jnp.pi * var) + (y - mu) ** 2 / var)
 
 
-def goal_posterior(pred: DTCPredictor, feats: ResidualFeatures, opts: ResidualOptions,
+def goal_posterior(pred: DTCPredictor, feats: ResidualFeatures, opts: MotionGPOptions,
                    grid_size: int, window_px: float) -> Array:
     """``(N, G)`` posterior over goals (module docstring)."""
     num_goals = feats.destinations.shape[0]
@@ -175,7 +175,7 @@ def goal_posterior(pred: DTCPredictor, feats: ResidualFeatures, opts: ResidualOp
 
 @functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
 def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *, horizon: int,
-                      num_samples: int, opts: ResidualOptions, grid_size: int = 4,
+                      num_samples: int, opts: MotionGPOptions, grid_size: int = 4,
                       window_px: float = 80.0) -> ResidualRollout:
     """Goal inference and the joint rollout (module docstring); same key, same samples."""
     n = feats.current.shape[0]
@@ -223,7 +223,7 @@ def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *
     return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)
 
 
-# --- the motion-prior rollout (ResidualOptions.motion) -------------------------------------------
+# --- the motion-prior rollout (MotionGPOptions.motion) -------------------------------------------
 
 
 class MotionFeatures(NamedTuple):
@@ -237,7 +237,7 @@ class MotionFeatures(NamedTuple):
     speed: NDArray
 
 
-def motion_features(crowd: Crowd, opts: ResidualOptions, n_pad: int) -> MotionFeatures:
+def motion_features(crowd: Crowd, opts: MotionGPOptions, n_pad: int) -> MotionFeatures:
     """The motion prior's inputs of every agent (observed run ending at ``t`` only)."""
     L = opts.history_steps
     h0 = np.tile([1.0, 0.0], (n_pad, 1))
@@ -265,7 +265,7 @@ def antithetic_normal(key: Array, shape: tuple, dtype) -> Array:
 @functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
 def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
                     mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
-                    opts: ResidualOptions, grid_size: int = 4,
+                    opts: MotionGPOptions, grid_size: int = 4,
                     window_px: float = 80.0) -> ResidualRollout:
     """Joint rollout with the motion prior and the GP correction (Algorithm 1 with this model).
 
@@ -345,7 +345,7 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
 @functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
 def simulate_motion_draws(draws: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
                           mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
-                          opts: ResidualOptions, grid_size: int = 4,
+                          opts: MotionGPOptions, grid_size: int = 4,
                           window_px: float = 80.0) -> ResidualRollout:
     """Full-Bayes rollout: :func:`simulate_motion` under each of ``K`` posterior draws.
 

@@ -1,9 +1,9 @@
 """crowdgp's own interaction model: a GP on the *velocity change* in the agent's heading frame.
 
 In the default rollout (second attempt) this GP is a correction: its mean, times
-``ResidualOptions.gp_gain``, bends the velocity of the damped-velocity motion prior
+``MotionGPOptions.gp_gain``, bends the velocity of the damped-velocity motion prior
 (:mod:`crowdgp.models.motion_gp.prior`); its own noise is not used there. The first attempt
-(``ResidualOptions(motion=False)``) used it alone, as described below.
+(``MotionGPOptions(motion=False)``) used it alone, as described below.
 
 Beyond the paper (project issue 8). The paper's GP maps an occupancy grid to a velocity with
 time-independent noise, so a pedestrian's persistent speed and direction count as noise; constant
@@ -34,7 +34,6 @@ Priors (weak; units px/step, counts): ``sigma_f ~ LogNormal(log 2, 1)``, ``sigma
 
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -45,85 +44,15 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from crowdgp.models.grids import neighbour_counts
+from crowdgp.models.motion_gp.options import MotionGPOptions
 
 
 #: speed is divided by this (px/step) before it enters the kernel, so its lengthscale is ~1
 SPEED_UNIT = 10.0
 MIN_SPEED = 1e-3
-TARGETS = ("residual", "velocity")
-GRID_MODES = ("per_sample", "mean")
 PRIOR_LOC = {"sigma_f": 2.0, "sigma_n": 1.5, "lengthscale": 2.0}
 PRIOR_SCALE = {"sigma_f": 1.0, "sigma_n": 1.0, "lengthscale": 1.5}
 MEAN_PRIOR_SCALE = 5.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ResidualOptions:
-    """Options of the crowdgp model (would become ``Config`` fields ``crowdgp_*``).
-
-    Defaults are the choices made on the training folds (:mod:`crowdgp.analysis.ablation`).
-
-    Attributes:
-        velocity_window: K, steps averaged into the mean function ``u_s`` (fold ADE: K=3 best).
-        target: ``"residual"`` (``v_s - u_s``) or ``"velocity"`` (``v_s``).
-        heading_frame: grids and targets in the heading frame (else image axes).
-        use_grid, use_goal, use_speed: which blocks enter the GP input (speed is always on when
-            the other two are off, so the input is never empty).
-        grid_mode: ``"per_sample"`` (each Monte Carlo sample its own grid) or ``"mean"``.
-        num_inducing: DTC inducing inputs (k-means of the training inputs).
-        noise_scale: multiplies the predictive standard deviation in the rollout (calibration;
-            chosen on the training folds).
-        goal_pairs: latest own pairs used for goal inference.
-        jitter: added to K_ZZ's diagonal, px^2/step^2.
-        motion: the rollout's dynamics are the damped-velocity motion prior of
-            :mod:`crowdgp.models.motion_gp.prior` with the GP's mean as a correction (``False``:
-            the first attempt, velocity = recent mean + GP draw).
-        history_steps: L, observed positions the motion prior's filter reads.
-        motion_speed: the motion prior's innovations scale with the speed (``kappa``).
-        motion_pool: each agent's variances carry its own partially pooled multiplier.
-        motion_speed_noise: the observation noise scales with the speed too (``kappa_r``).
-        gp_gain: beta, the multiplier of the GP correction in the motion rollout (0: no GP;
-            0.25 chosen on the training folds: H=20 ADE 12.85 px against 14.51 without the GP,
-            14.13 with 0.5, constant velocity 15.92).
-    """
-
-    velocity_window: int = 3
-    target: str = "residual"
-    heading_frame: bool = True
-    use_grid: bool = True
-    use_goal: bool = True
-    use_speed: bool = True
-    grid_mode: str = "per_sample"
-    num_inducing: int = 64
-    noise_scale: float = 1.0
-    goal_pairs: int = 16
-    jitter: float = 1e-6
-    motion: bool = True
-    history_steps: int = 8
-    motion_speed: bool = True
-    motion_pool: bool = True
-    motion_speed_noise: bool = False
-    gp_gain: float = 0.25
-
-    def __post_init__(self) -> None:
-        if self.history_steps < 2 or self.gp_gain < 0:
-            raise ValueError(f"history_steps must be >= 2 and gp_gain >= 0, got "
-                             f"{self.history_steps}, {self.gp_gain}")
-        if self.velocity_window < 1:
-            raise ValueError(f"velocity_window must be >= 1, got {self.velocity_window}")
-        if self.target not in TARGETS:
-            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
-        if self.grid_mode not in GRID_MODES:
-            raise ValueError(f"grid_mode must be one of {GRID_MODES}, got {self.grid_mode!r}")
-        if self.num_inducing < 1 or self.goal_pairs < 1 or not self.noise_scale > 0:
-            raise ValueError("num_inducing, goal_pairs must be >= 1 and noise_scale > 0")
-
-    @property
-    def speed_on(self) -> bool:
-        return self.use_speed or not (self.use_grid or self.use_goal)
-
-    def input_dim(self, num_cells: int) -> int:
-        return num_cells * self.use_grid + 2 * self.use_goal + int(self.speed_on)
 
 
 # --- features of one agent (pure, vmapped by callers) ------------------------------------------
@@ -177,7 +106,7 @@ def heading_grid(ego, h, n, others, valid, grid_size: int, window_px: float) -> 
     return neighbour_counts(rel, ok, grid_size, window_px)
 
 
-def agent_input(ego, u, others, valid, goal_px, opts: ResidualOptions, grid_size: int,
+def agent_input(ego, u, others, valid, goal_px, opts: MotionGPOptions, grid_size: int,
                 window_px: float) -> tuple[Array, Array, Array, Array]:
     """GP input of one agent at one step and its frame.
 
@@ -194,7 +123,7 @@ def agent_input(ego, u, others, valid, goal_px, opts: ResidualOptions, grid_size
     return assemble_input(grid, ego, u, goal_px, h, n, opts), grid, h, n
 
 
-def assemble_input(grid, ego, u, goal_px, h, n, opts: ResidualOptions) -> Array:
+def assemble_input(grid, ego, u, goal_px, h, n, opts: MotionGPOptions) -> Array:
     """Concatenate the enabled input blocks ``[grid, goal (cos, sin), speed]`` -> ``(D,)``
     (leading axes are batch axes: ``(..., D)``)."""
     parts = []
@@ -209,13 +138,13 @@ def assemble_input(grid, ego, u, goal_px, h, n, opts: ResidualOptions) -> Array:
     return jnp.concatenate(parts, axis=-1)
 
 
-def target_of(v, u, h, n, opts: ResidualOptions) -> Array:
+def target_of(v, u, h, n, opts: MotionGPOptions) -> Array:
     """``y = R^T (v - u)`` (residual) or ``R^T v`` (velocity): ``(2,)``."""
     base = jnp.asarray(v) - jnp.asarray(u) if opts.target == "residual" else jnp.asarray(v)
     return to_frame(base, h, n)
 
 
-def velocity_of(y, u, h, n, opts: ResidualOptions) -> Array:
+def velocity_of(y, u, h, n, opts: MotionGPOptions) -> Array:
     """Inverse of :func:`target_of`: the image velocity ``(2,)`` of a target ``y (2,)``."""
     v = from_frame(y, h, n)
     return v + jnp.asarray(u) if opts.target == "residual" else v
