@@ -35,7 +35,7 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
-from crowdgp.atomic import atomic_path
+from crowdgp.fileformat import write_netcdf
 from crowdgp.config import Config
 from crowdgp.geometry import pixel_to_world
 from crowdgp.provenance import stamp
@@ -156,8 +156,7 @@ def write_samples(path: str | Path, ds: xr.Dataset) -> None:
               "compression": "gzip", "compression_opts": 4, "shuffle": True}
     encoding = {"samples_m": dict(packed, chunksizes=(min(64, ds.sizes["prediction"]),) + ds["samples_m"].shape[1:]),
                 "truth_m": packed}
-    with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="h5netcdf", encoding=encoding)
+    write_netcdf(path, ds, tag=("format", FORMAT), version=FORMAT_VERSION, encoding=encoding)
 
 
 def read_samples(path: str | Path) -> xr.Dataset:

@@ -1,4 +1,9 @@
-"""The checks every crowdgp netCDF reader makes before it trusts a file.
+"""crowdgp's netCDF files: the one writer and the checks every reader makes before it trusts a file.
+
+Every format (model, posteriors, samples, forecasts, crowdgp's model) is written by
+:func:`write_netcdf`: its tag and ``format_version``, optional provenance
+(:func:`crowdgp.provenance.netcdf_attrs`) and content checksum, written atomically (an interrupted
+write leaves the old file or none).
 
 Model (``model.nc``), posterior (``posterior.nc``), samples (``samples.nc``) and forecast files
 share one prologue: the file exists and is whole netCDF, it carries crowdgp's tag (``kind`` or
@@ -10,13 +15,57 @@ what to do (refit, sample again, rerun).
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
+from crowdgp.atomic import atomic_path
 from crowdgp.errors import ModelFileError
+
+
+def write_netcdf(path: str | Path, obj: xr.Dataset | xr.DataTree, *, tag: tuple[str, str], version: int,
+                 attrs: dict | None = None, checksum: Callable | None = None,
+                 encoding: dict | None = None) -> Path:
+    """Write ``obj`` (a copy: the caller's object is not touched) to ``path`` atomically.
+
+    Args:
+        tag: ``(name, value)``, the attribute a reader checks (:func:`check_header`).
+        version: the ``format_version`` attribute.
+        attrs: more attributes (provenance, options), set after the tag.
+        checksum: ``checksum(obj) -> str`` stored as ``content_sha256`` once the attributes are set.
+        encoding: xarray's per-variable encoding (a ``Dataset`` only).
+    """
+    path = Path(path)
+    obj = obj.copy()
+    obj.attrs.update({tag[0]: tag[1], "format_version": version, **(attrs or {})})
+    if checksum is not None:
+        obj.attrs["content_sha256"] = checksum(obj)
+    with atomic_path(path) as tmp:
+        if encoding is None:
+            obj.to_netcdf(tmp, engine="h5netcdf")
+        else:
+            obj.to_netcdf(tmp, engine="h5netcdf", encoding=encoding)
+    return path
+
+
+def content_hash(ds: xr.Dataset) -> str:
+    """SHA-256 over every stored array of a ``Dataset`` (data variables and coordinates) and every
+    attribute but the checksum itself (e.g. the config)."""
+    digest = hashlib.sha256()
+    for name in sorted(ds.variables):
+        arr = np.ascontiguousarray(ds[name].values)
+        digest.update(name.encode())
+        digest.update(str(arr.dtype).encode())
+        digest.update(str(arr.shape).encode())
+        digest.update(arr.tobytes())
+    for key in sorted(k for k in ds.attrs if k != "content_sha256"):
+        value = ds.attrs[key]
+        value = value.item() if isinstance(value, np.generic) else value
+        digest.update(f"{key}={value!r}\n".encode())
+    return digest.hexdigest()
 
 
 def read_netcdf(path: str | Path, what: str, *, tree: bool = False) -> xr.Dataset | xr.DataTree:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import platform
 import subprocess
 from importlib.metadata import PackageNotFoundError, version
@@ -46,4 +48,15 @@ def stamp(config: Any, data_hash: str) -> dict[str, Any]:
         "code_version": code_version(),
         "crowdgp_version": crowdgp.__version__,
         "packages": package_versions(),
+    }
+
+
+def netcdf_attrs(config: Any, data_hash: str) -> dict[str, str]:
+    """:func:`stamp` as netCDF attributes (strings: ``config`` and ``packages`` as JSON)."""
+    prov = stamp(config, data_hash)
+    return {
+        "config": json.dumps(prov["config"], sort_keys=True),
+        "data_sha256": data_hash,
+        "code_version": prov["code_version"],
+        "packages": json.dumps(prov["packages"], sort_keys=True),
     }

@@ -8,7 +8,6 @@ truncated, tampered or incompatible file gets a clear :class:`~crowdgp.errors.Mo
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -16,35 +15,17 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
-from crowdgp.fileformat import check_checksum, check_header, read_netcdf
+from crowdgp.fileformat import check_checksum, check_header, content_hash, read_netcdf, write_netcdf
 from crowdgp.errors import ConfigError, ModelFileError
 from crowdgp.inference.map_fit import AXES, InteractionFit
 from crowdgp.models.gp import Collapsed, Hyper
-from crowdgp.provenance import stamp
+from crowdgp.provenance import netcdf_attrs
 
 KIND = "crowdgp.interaction_model"
 FORMAT_VERSION = 1
 _HYPER = ("sigma_f", "lengthscale", "sigma_n", "mean")
 _DATA = ("inputs", "mean", "counts", "within_ss", "mask")
-
-
-def content_hash(ds: xr.Dataset) -> str:
-    """SHA-256 over every stored array (data variables and coordinates, e.g. the destinations)
-    and every attribute but the checksum itself (e.g. the config)."""
-    digest = hashlib.sha256()
-    for name in sorted(ds.variables):
-        arr = np.ascontiguousarray(ds[name].values)
-        digest.update(name.encode())
-        digest.update(str(arr.dtype).encode())
-        digest.update(str(arr.shape).encode())
-        digest.update(arr.tobytes())
-    for key in sorted(k for k in ds.attrs if k != "content_sha256"):
-        value = ds.attrs[key]
-        value = value.item() if isinstance(value, np.generic) else value
-        digest.update(f"{key}={value!r}\n".encode())
-    return digest.hexdigest()
 
 
 def to_dataset(fit: InteractionFit, config: Config, data_hash: str, destinations_px) -> xr.Dataset:
@@ -73,29 +54,17 @@ def to_dataset(fit: InteractionFit, config: Config, data_hash: str, destinations
         "goal_x_px": ("goal", np.asarray(destinations_px)[:, 0]),
         "goal_y_px": ("goal", np.asarray(destinations_px)[:, 1]),
     }
-    prov = stamp(config, data_hash)
     ds = xr.Dataset(data_vars, coords=coords)
-    ds.attrs.update(
-        kind=KIND,
-        format_version=FORMAT_VERSION,
-        mean_function=fit.mean_function,
-        prior=fit.prior,
-        config=json.dumps(prov["config"], sort_keys=True),
-        data_sha256=data_hash,
-        code_version=prov["code_version"],
-        packages=json.dumps(prov["packages"], sort_keys=True),
-    )
+    ds.attrs.update(kind=KIND, format_version=FORMAT_VERSION, mean_function=fit.mean_function,
+                    prior=fit.prior, **netcdf_attrs(config, data_hash))
     ds.attrs["content_sha256"] = content_hash(ds)
     return ds
 
 
 def save_model(path: str | Path, fit: InteractionFit, config: Config, data_hash: str, destinations_px) -> Path:
     """Write the model atomically to ``path`` (netCDF4 via h5netcdf)."""
-    path = Path(path)
     ds = to_dataset(fit, config, data_hash, destinations_px)
-    with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="h5netcdf")
-    return path
+    return write_netcdf(path, ds, tag=("kind", KIND), version=FORMAT_VERSION, checksum=content_hash)
 
 
 class LoadedModel:

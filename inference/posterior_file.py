@@ -26,13 +26,12 @@ from typing import NamedTuple
 import numpy as np
 import xarray as xr
 
-from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
-from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf
+from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf, write_netcdf
 from crowdgp.errors import ConfigError, ModelFileError
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.models.gp import Hyper
-from crowdgp.provenance import stamp
+from crowdgp.provenance import netcdf_attrs
 
 KIND = "crowdgp.interaction_posterior"
 FORMAT_VERSION = 1
@@ -64,19 +63,8 @@ def save_posterior(path: str | Path, tree: xr.DataTree, config: Config, data_has
         cd["goal_x_px"] = ("goal", dest[:, 0])
         cd["goal_y_px"] = ("goal", dest[:, 1])
         tree["constant_data"] = xr.DataTree(cd)
-    prov = stamp(config, data_hash)
-    tree.attrs.update(
-        kind=KIND,
-        format_version=FORMAT_VERSION,
-        config=json.dumps(prov["config"], sort_keys=True),
-        data_sha256=data_hash,
-        code_version=prov["code_version"],
-        packages=json.dumps(prov["packages"], sort_keys=True),
-    )
-    tree.attrs["content_sha256"] = content_hash(tree)
-    with atomic_path(path) as tmp:
-        tree.to_netcdf(tmp, engine="h5netcdf")
-    return path
+    return write_netcdf(path, tree, tag=("kind", KIND), version=FORMAT_VERSION,
+                        attrs=netcdf_attrs(config, data_hash), checksum=content_hash)
 
 
 class LoadedPosterior(NamedTuple):

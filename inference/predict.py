@@ -16,7 +16,6 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
-from crowdgp.atomic import atomic_path
 from crowdgp.config import Config
 from crowdgp.inference.crowd import observe_crowd
 from crowdgp.inference.map_fit import InteractionFit
@@ -140,14 +139,10 @@ _FORECAST_VARS = ("samples_px", "samples_m", "mean_px", "mean_m", "goal_posterio
 
 def save_forecast(path, fc: CrowdForecast, provenance: dict):
     """Write the forecast atomically with its format, version and content checksum."""
-    from crowdgp.inference.model_file import content_hash
+    from crowdgp.fileformat import content_hash, write_netcdf
 
-    ds = forecast_dataset(fc, provenance)
-    ds.attrs.update(format=FORECAST_FORMAT, format_version=FORECAST_VERSION)
-    ds.attrs["content_sha256"] = content_hash(ds)
-    with atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="h5netcdf")
-    return path
+    return write_netcdf(path, forecast_dataset(fc, provenance), tag=("format", FORECAST_FORMAT),
+                        version=FORECAST_VERSION, checksum=content_hash)
 
 
 def load_forecast(path) -> xr.Dataset:
@@ -155,8 +150,7 @@ def load_forecast(path) -> xr.Dataset:
     whole, unmodified crowdgp forecast of this format version."""
     from pathlib import Path
 
-    from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf
-    from crowdgp.inference.model_file import content_hash
+    from crowdgp.fileformat import check_checksum, check_header, check_present, content_hash, read_netcdf
 
     path = Path(path)
     ds = read_netcdf(path, "forecast")

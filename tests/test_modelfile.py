@@ -15,7 +15,8 @@ from crowdgp.models.features import GoalData, Pairs
 
 from crowdgp.config import Config
 from crowdgp.errors import ModelFileError
-from crowdgp.inference.model_file import FORMAT_VERSION, KIND, content_hash, load_model, save_model
+from crowdgp.fileformat import content_hash
+from crowdgp.inference.model_file import FORMAT_VERSION, KIND, load_model, save_model
 
 DATA_HASH = "ab" * 32
 DEST = np.array([[12.5, 300.25], [600.0, 1.0 / 3.0]])

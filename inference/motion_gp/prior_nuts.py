@@ -67,10 +67,10 @@ from crowdgp.models.motion_gp.prior import (
 from jax import Array
 from numpy.typing import NDArray
 
-from crowdgp.atomic import atomic_path
+from crowdgp.fileformat import write_netcdf
 from crowdgp.config import Config
 from crowdgp.errors import ModelFileError
-from crowdgp.provenance import stamp
+from crowdgp.provenance import netcdf_attrs
 
 KIND = "crowdgp.motion_posterior"
 FORMAT_VERSION = 1
@@ -370,16 +370,8 @@ def prediction_draws(tree: xr.DataTree, config: Config) -> MotionParams:
 
 def save_motion_posterior(path: str | Path, tree: xr.DataTree, config: Config, data_hash: str) -> Path:
     """Write ``tree`` atomically to netCDF with provenance (config, data hash, code version)."""
-    path = Path(path)
-    tree = tree.copy()
-    prov = stamp(config, data_hash)
-    tree.attrs.update(kind=KIND, format_version=FORMAT_VERSION, data_sha256=data_hash,
-                      config=json.dumps(prov["config"], sort_keys=True),
-                      code_version=prov["code_version"],
-                      packages=json.dumps(prov["packages"], sort_keys=True))
-    with atomic_path(path) as tmp:
-        tree.to_netcdf(tmp, engine="h5netcdf")
-    return path
+    return write_netcdf(path, tree, tag=("kind", KIND), version=FORMAT_VERSION,
+                        attrs=netcdf_attrs(config, data_hash))
 
 
 def load_motion_posterior(path: str | Path) -> xr.DataTree:
