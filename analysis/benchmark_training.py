@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 from crowdgp.atomic import atomic_path, write_text
 from crowdgp.config import Config
 from crowdgp.errors import CrowdGPWarning, DataError
+from crowdgp.inference.predictors import baseline, paper_model
 from crowdgp.scene import Scene
 
 #: training sizes of the study (``None``: every pedestrian of the scene / of the fold's pool)
@@ -446,7 +447,7 @@ def _lookup(errors: TrainingErrors, fold, size: str, method: str, metric: str, h
 
 
 def _pooled_sizes(errors: TrainingErrors) -> list[str]:
-    return list(dict.fromkeys(r["size"] for r in errors.rows if r["fold"] == "pooled" and r["method"] == "ours"))
+    return list(dict.fromkeys(r["size"] for r in errors.rows if r["fold"] == "pooled" and r["method"] == paper_model()))
 
 
 def _log_axes(ax, ticks, *, log_y: bool) -> None:
@@ -492,16 +493,16 @@ def plot_training_scaling(fit_study: FitTimeStudy, errors: TrainingErrors, path:
     ax_t.legend(fontsize=7)
     sizes = _pooled_sizes(errors)
     for h, colour in ((5, "C0"), (20, "C3")):
-        pts = [(_lookup(errors, "pooled", s, "ours", "ade", h, "px")) for s in sizes]
+        pts = [(_lookup(errors, "pooled", s, paper_model(), "ade", h, "px")) for s in sizes]
         pts = [p for p in pts if p is not None]
         if pts:
             ax_e.errorbar([p["train_peds"] for p in pts], [p["value"] for p in pts],
                           yerr=[[p["value"] - p["ci_low"] for p in pts], [p["ci_high"] - p["value"] for p in pts]],
                           marker="o", capsize=3, color=colour, label=f"ours, H = {h}")
-        cv = _lookup(errors, "pooled", "-", "constant_velocity", "ade", h, "px")
+        cv = _lookup(errors, "pooled", "-", baseline(), "ade", h, "px")
         if cv is not None:
             ax_e.axhline(cv["value"], color=colour, ls="--", lw=1, label=f"constant velocity, H = {h}")
-    pooled_x = {r["train_peds"] for r in errors.rows if r["fold"] == "pooled" and r["method"] == "ours"}
+    pooled_x = {r["train_peds"] for r in errors.rows if r["fold"] == "pooled" and r["method"] == paper_model()}
     _log_axes(ax_e, sorted(pooled_x), log_y=False)
     ax_e.set_xlabel("training pedestrians (mean over folds)")
     ax_e.set_ylabel("ADE, px (pooled over folds, 95% CI)")
@@ -536,8 +537,8 @@ def error_sentence(errors: TrainingErrors, units: str = "px") -> str:
     and constant velocity."""
     h = max(errors.horizons)
     sizes = _pooled_sizes(errors)
-    pts = [r for r in (_lookup(errors, "pooled", s, "ours", "ade", h, units) for s in sizes) if r is not None]
-    cv = _lookup(errors, "pooled", "-", "constant_velocity", "ade", h, units)
+    pts = [r for r in (_lookup(errors, "pooled", s, paper_model(), "ade", h, units) for s in sizes) if r is not None]
+    cv = _lookup(errors, "pooled", "-", baseline(), "ade", h, units)
     if not pts or cv is None:
         return "No training size was fitted in every fold: nothing pooled to compare."
     pts = sorted(pts, key=lambda r: r["train_peds"])
@@ -606,7 +607,7 @@ def training_markdown(fit_study: FitTimeStudy, errors: TrainingErrors,
         lines += ["", f"Pooled over folds, {units} (ADE | FDE per H):", "",
                   "| method | n | mean train peds | " + " | ".join(f"ADE {h}" for h in hs) + " | "
                   + " | ".join(f"FDE {h}" for h in hs) + " |", "|" + "---|" * (3 + 2 * len(hs))]
-        for method, sizes in (("constant_velocity", ["-"]), ("ours", _pooled_sizes(errors))):
+        for method, sizes in ((baseline(), ["-"]), (paper_model(), _pooled_sizes(errors))):
             for s in sizes:
                 cells = []
                 peds = "–"
@@ -622,9 +623,9 @@ def training_markdown(fit_study: FitTimeStudy, errors: TrainingErrors,
               "| fold | method | n | train peds | " + " | ".join(f"ADE {h}" for h in h_show) + " | "
               + " | ".join(f"FDE {h}" for h in h_show) + " |", "|" + "---|" * (4 + 2 * len(h_show))]
     for f in errors.folds:
-        sizes = ["-"] + list(dict.fromkeys(r["size"] for r in errors.rows if r["fold"] == f["index"] and r["method"] == "ours"))
+        sizes = ["-"] + list(dict.fromkeys(r["size"] for r in errors.rows if r["fold"] == f["index"] and r["method"] == paper_model()))
         for s in sizes:
-            method = "constant_velocity" if s == "-" else "ours"
+            method = baseline() if s == "-" else paper_model()
             cells, peds = [], "–"
             for metric in ("ade", "fde"):
                 for h in h_show:

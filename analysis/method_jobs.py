@@ -25,12 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-#: methods whose Monte Carlo samples are kept and scored (``samples.nc``)
-SAMPLED_METHODS = ("ours", "ours_nuts", "crowdgp", "crowdgp_nuts", "crowdgp_cal", "crowdgp_nuts_cal")
-#: methods that read the motion prior's NUTS posterior (``motion_posterior.nc``)
-MOTION_POSTERIOR_METHODS = ("crowdgp_nuts", "crowdgp_nuts_cal")
-#: the order in which a pool starts methods: the slowest first, so the last to finish is short
-COST_ORDER = ("crowdgp_nuts_cal", "crowdgp_nuts", "crowdgp_cal", "crowdgp", "ours_nuts", "igp", "ours", "ours_frozen", "social_force", "constant_velocity")
+from crowdgp.inference.predictors import build, method
 
 
 class MethodJob(NamedTuple):
@@ -41,10 +36,10 @@ class MethodJob(NamedTuple):
         scene_dir: the scene folder. seconds_per_step: the scene's step.
         config_json: :meth:`Config.to_json`. protocols: the protocols to evaluate.
         scenarios: the ``paper`` scenarios (empty without that protocol).
-        extra: stage-key inputs beyond the run's (the posterior's SHA-256 for ``ours_nuts``, the
-            motion posterior's for ``crowdgp_nuts`` and ``crowdgp_nuts_cal``).
-        posterior: ``posterior.nc`` for ``ours_nuts``, ``motion_posterior.nc`` for
-            ``crowdgp_nuts`` and ``crowdgp_nuts_cal``, else ``None``.
+        extra: stage-key inputs beyond the run's (the SHA-256 of the posterior file the method
+            reads, if it reads one).
+        posterior: the posterior file the method reads (``Method.reads``: ``posterior.nc`` or
+            ``motion_posterior.nc``), else ``None``.
         resume: reuse a finished stage whose key is unchanged. progress: tqdm bars.
     """
 
@@ -88,7 +83,6 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
     ``cache`` (:class:`~crowdgp.analysis.stage_cache.StageCache`) are read from ``job``'s files
     when not given (in a worker)."""
     from crowdgp.analysis.evaluate import evaluate, read_predictions, write_predictions
-    from crowdgp.analysis.reproduce import build_predictors
     from crowdgp.analysis.samples import SampleCollector, read_samples, score_samples, write_samples
     from crowdgp.analysis.stage_cache import StageCache
     from crowdgp.config import Config
@@ -114,24 +108,17 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
     if reused:
         rows = read_predictions(rows_path)
     else:
-        if fit is None and name.startswith("ours"):
-            from crowdgp.inference.model_file import load_model
-
-            fit = load_model(out / "model.nc").fit
-        motion_tree = None
-        if name in MOTION_POSTERIOR_METHODS:
-            from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
-
-            motion_tree = load_motion_posterior(job.posterior)
-        elif tree is None and job.posterior is not None:
-            from crowdgp.inference.posterior_file import load_posterior
-
-            tree = load_posterior(job.posterior).tree
+        entry = method(name)
+        given = {"fit": fit, "posterior": tree}
+        resources = {}
+        if entry.reads is not None:
+            resources[entry.reads] = given.get(entry.reads)
+            if resources[entry.reads] is None:
+                resources[entry.reads] = load_resource(entry.reads, out, job.posterior)
         split = train_split(scene, config.num_train)
         t0 = time.perf_counter()
-        predictor = build_predictors(scene, split, config, fit, [name], posterior=tree,
-                                     motion_posterior=motion_tree)[0]
-        collector = SampleCollector(scene, config, [name]) if name in SAMPLED_METHODS else None
+        predictor = build(name, scene, split, config, **resources)
+        collector = SampleCollector(scene, config, [name]) if entry.sampled else None
         ev = evaluate(scene, [predictor], config, protocols=job.protocols,
                       scenarios=list(job.scenarios) or None, progress=job.progress, sink=collector)
         seconds[f"evaluate {name}"] = time.perf_counter() - t0
@@ -153,8 +140,20 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
                         scores, seconds, reused)
 
 
-#: methods whose stage reads the run's MAP fit or posterior (``model.nc``, ``posterior.nc``)
-FIT_METHODS = ("ours", "ours_frozen", "ours_nuts")
+def load_resource(resource: str, out: Path, posterior: str | None):
+    """What a method reads (:data:`~crowdgp.inference.predictors.RESOURCES`), from the run's files:
+    the MAP fit from ``out/model.nc``, a posterior's ``DataTree`` from the file ``posterior``."""
+    if resource == "fit":
+        from crowdgp.inference.model_file import load_model
+
+        return load_model(out / "model.nc").fit
+    if resource == "posterior":
+        from crowdgp.inference.posterior_file import load_posterior
+
+        return load_posterior(posterior).tree
+    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
+
+    return load_motion_posterior(posterior)
 
 
 def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepare=None,
@@ -163,10 +162,10 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepar
 
     ``workers <= 1``: one after the other in this process (``in_process``: ``scene``, ``fit``,
     ``tree``, ``cache`` passed to :func:`run_method`). Otherwise a pool of ``workers`` spawned
-    processes, the costliest methods first (:data:`COST_ORDER`). ``on_done(result)`` is called as
+    processes, the costliest methods first (``Method.cost``). ``on_done(result)`` is called as
     each finishes (progress lines).
 
-    ``prepare``: what the :data:`FIT_METHODS` need first (the MAP fit, written to ``model.nc``),
+    ``prepare``: what the methods that read the MAP fit need first (written to ``model.nc``),
     called once in this process; it returns more ``in_process`` arguments (``{"fit": ...}``). With
     a pool, the other methods are already running while it works (the parent is otherwise idle),
     and the fitted methods are queued after it returns; without one it runs first.
@@ -184,9 +183,8 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepar
 
     from crowdgp import compile_cache
 
-    rank = {m: i for i, m in enumerate(COST_ORDER)}
-    order = sorted(range(len(jobs)), key=lambda i: (rank.get(jobs[i].name, -1), i))
-    later = [i for i in order if jobs[i].name in FIT_METHODS] if prepare is not None else []
+    order = sorted(range(len(jobs)), key=lambda i: (-method(jobs[i].name).cost, i))
+    later = [i for i in order if method(jobs[i].name).reads == "fit"] if prepare is not None else []
     results: dict[int, MethodResult] = {}
     with compile_cache.worker_pool(min(workers, len(jobs))) as pool:
         futures = {pool.submit(run_method, jobs[i]): i for i in order if i not in later}

@@ -22,7 +22,7 @@ from crowdgp.config import Config
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene
 
-DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force", "crowdgp", "crowdgp_cal")
+from crowdgp.inference.predictors import DEFAULT_METHODS, RESOURCE_FILES, method, reading, with_full_bayes
 
 
 class Stages:
@@ -47,42 +47,6 @@ class Stages:
         if not self.quiet:
             print(f"    {name}: {self.times[name]:.1f} s", flush=True)
         return out
-
-
-def build_predictors(scene: Scene, split, config: Config, fit, methods: Sequence[str], *, posterior=None,
-                     motion_posterior=None):
-    """Predictors of ``methods`` (registry names). ``ours*`` get the MAP ``fit``; ``ours_nuts``
-    also the NUTS ``posterior`` (a ``DataTree``; required for it), ``crowdgp_nuts`` the
-    ``motion_posterior`` (a ``DataTree`` or file of
-    :func:`crowdgp.inference.motion_gp.prior_nuts.save_motion_posterior`; required for it and for
-    ``crowdgp_nuts_cal``)."""
-    from crowdgp.analysis.method_jobs import MOTION_POSTERIOR_METHODS
-    import crowdgp.inference.baseline_predictors  # noqa: F401  (registers the baselines)
-    import crowdgp.inference.igp.predictor  # noqa: F401
-    import crowdgp.inference.nuts_fit  # noqa: F401
-    import crowdgp.inference.ours_predictor  # noqa: F401
-    import crowdgp.inference.motion_gp.recalibrated_predictor  # noqa: F401
-    import crowdgp.inference.motion_gp.predictor  # noqa: F401
-    from crowdgp.inference.predictors import REGISTRY
-
-    out = []
-    for name in methods:
-        if name not in REGISTRY:
-            raise ValueError(f"unknown method {name!r}; known: {sorted(REGISTRY)}")
-        factory = REGISTRY[name]
-        if name == "ours_nuts":
-            if posterior is None:
-                raise ValueError("method 'ours_nuts' needs a NUTS posterior (reproduce --inference nuts)")
-            out.append(factory(scene, split, config, posterior=posterior))
-        elif name in MOTION_POSTERIOR_METHODS:
-            if motion_posterior is None:
-                raise ValueError(f"method {name!r} needs a motion posterior (reproduce --inference nuts)")
-            out.append(factory(scene, split, config, motion_posterior=motion_posterior))
-        elif name.startswith("ours"):
-            out.append(factory(scene, split, config, fit=fit))
-        else:
-            out.append(factory(scene, split, config))
-    return out
 
 
 def goal_inference_report(scene, config, fit, out_dir: Path) -> dict:
@@ -279,7 +243,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     """
     from crowdgp import compile_cache
     from crowdgp.analysis.evaluate import concat_predictions, concat_rows
-    from crowdgp.analysis.method_jobs import MOTION_POSTERIOR_METHODS, MethodJob, concat_scores, run_methods
+    from crowdgp.analysis.method_jobs import MethodJob, concat_scores, run_methods
     from crowdgp.analysis.findings import findings
     from crowdgp.analysis.samples import (
         merge_samples, plot_reliability, read_samples, sample_metrics_markdown, sample_table_rows, write_samples,
@@ -295,13 +259,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         from crowdgp.errors import ConfigError
 
         raise ConfigError("a posterior file (--posterior, --motion-posterior) needs inference='nuts'")
-    methods = list(methods)
-    if inference == "nuts" and "ours" in methods and "ours_nuts" not in methods:
-        methods.append("ours_nuts")
-    if inference == "nuts" and "crowdgp" in methods and "crowdgp_nuts" not in methods:
-        methods.append("crowdgp_nuts")
-    if inference == "nuts" and "crowdgp_cal" in methods and "crowdgp_nuts_cal" not in methods:
-        methods.append("crowdgp_nuts_cal")
+    methods = with_full_bayes(methods) if inference == "nuts" else list(methods)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(quiet=not progress)
@@ -322,23 +280,24 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         return {"fit": fitted["fit"]}
 
     tree, nuts_info = (None, None)
-    if "ours_nuts" in methods:  # the posterior stage reads the fit, and ours_nuts's job the posterior's hash
+    if reading("posterior", methods):  # its stage reads the fit, and the methods' jobs its hash
         prepare()
         prepare = None
         tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fitted["fit"], posterior, progress, jobs)
     motion_info = None
-    if any(m in methods for m in MOTION_POSTERIOR_METHODS):
+    if reading("motion_posterior", methods):
         motion_info = _motion_nuts_stage(scene, config, out, cache, stages, motion_posterior, progress)
-    extra = {"ours_nuts": ({"posterior": nuts_info["posterior_sha256"]} if nuts_info else {}, "posterior.nc"),
-             **{m: ({"motion_posterior": motion_info["motion_posterior_sha256"]} if motion_info else {},
-                    "motion_posterior.nc") for m in MOTION_POSTERIOR_METHODS}}
+    hashes = {"posterior": nuts_info and nuts_info["posterior_sha256"],
+              "motion_posterior": motion_info and motion_info["motion_posterior_sha256"]}
 
-    method_jobs = [
-        MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(), tuple(protocols),
-                  tuple(scenarios), extra[name][0] if name in extra else {},
-                  str(out / extra[name][1]) if name in extra else None, resume, progress and jobs <= 1)
-        for name in methods
-    ]
+    def job(name: str) -> MethodJob:
+        reads = method(name).reads  # a posterior file's hash enters the stage key
+        file = RESOURCE_FILES.get(reads)
+        return MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(),
+                         tuple(protocols), tuple(scenarios), {reads: hashes[reads]} if file else {},
+                         str(out / file) if file else None, resume, progress and jobs <= 1)
+
+    method_jobs = [job(name) for name in methods]
 
     def done(res):
         for stage, seconds in res.seconds.items():

@@ -36,6 +36,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from crowdgp.fileformat import write_netcdf
+from crowdgp.analysis.table import TableRow, _summary, table_from_file
 from crowdgp.config import Config
 from crowdgp.geometry import pixel_to_world
 from crowdgp.provenance import stamp
@@ -209,7 +210,6 @@ def score_samples(ds: xr.Dataset, horizons) -> SampleScores:
 
 
 def _aggregate(protocol: str, vals, scenario, robot, agent, config: Config, name):
-    from crowdgp.analysis.table import _summary
 
     if protocol == "paper":
         keys, inv = np.unique(np.stack([scenario, robot], axis=1), axis=0, return_inverse=True)
@@ -221,7 +221,6 @@ def _aggregate(protocol: str, vals, scenario, robot, agent, config: Config, name
 
 def sample_table_rows(ds: xr.Dataset, config: Config, scores: SampleScores | None = None) -> list:
     """``table.csv`` rows of the sample metrics and the goal accuracy (see the module docstring)."""
-    from crowdgp.analysis.table import TableRow
 
     scores = scores or score_samples(ds, config.horizons)
     out = []
@@ -334,3 +333,14 @@ def sample_metrics_markdown(rows: list) -> str:
             cells.append("–" if r is None else f"{r.value:.3f} [{r.ci_low:.3f}, {r.ci_high:.3f}]")
         lines += ["| goal_accuracy | t0 | " + " | ".join(cells) + " |", ""]
     return "\n".join(lines)
+
+
+def table_from_outputs(folder: str | Path, config: Config) -> list[TableRow]:
+    """``table.csv`` of a reproduction folder recomputed from its exported files only:
+    ``predictions.csv.gz`` (ADE, FDE, collision rate) and, where present, ``samples.nc`` (the
+    sample-based rows, :func:`sample_table_rows`), in that order."""
+    folder = Path(folder)
+    table = table_from_file(folder / "predictions.csv.gz", config)
+    if (folder / "samples.nc").is_file():
+        table = table + sample_table_rows(read_samples(folder / "samples.nc"), config)
+    return table

@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from crowdgp.atomic import write_text
 from crowdgp.config import Config
 from crowdgp.errors import DataError
+from crowdgp.inference.predictors import in_table_i, published
 
 TABLE_COLUMNS = (
     "protocol",
@@ -55,14 +56,6 @@ TABLE_COLUMNS = (
 #: name of the reference rows of the true paths' collision rate
 GROUND_TRUTH = "ground_truth"
 
-#: Table I of the paper (pixels; ``paper`` protocol): (method, metric) -> value per horizon
-PAPER_HORIZONS = (1, 2, 5, 10, 20)
-PAPER_TABLE_I = {
-    ("igp", "ade"): (3.42, 5.66, 15.75, 21.59, 41.51),
-    ("ours", "ade"): (4.42, 6.14, 12.09, 21.52, 34.63),
-    ("igp", "fde"): (3.42, 7.12, 23.18, 38.75, 67.41),
-    ("ours", "fde"): (4.42, 7.78, 19.77, 36.25, 54.2),
-}
 
 
 class TableRow(NamedTuple):
@@ -80,11 +73,10 @@ class TableRow(NamedTuple):
 
 
 def paper_value(protocol: str, method: str, metric: str, horizon: int, units: str) -> float:
-    """The paper's Table I entry for this row, NaN if the paper has none."""
-    if protocol != "paper" or units != "px" or horizon not in PAPER_HORIZONS:
-        return math.nan
-    values = PAPER_TABLE_I.get((method, metric))
-    return math.nan if values is None else values[PAPER_HORIZONS.index(horizon)]
+    """The paper's Table I entry for this row (the method's registered ``published`` values), NaN
+    if the paper has none."""
+    value = published(method, metric, horizon) if protocol == "paper" and units == "px" else None
+    return math.nan if value is None else value
 
 
 class PerPrediction(NamedTuple):
@@ -380,13 +372,13 @@ def table_markdown(table: list[TableRow], notes: dict[str, str] | None = None) -
             sub = [r for r in table if r.protocol == protocol and r.units == units]
             if not sub:
                 continue
-            methods = sorted({r.method for r in sub}, key=lambda m: (m not in ("igp", "ours"), m))
+            methods = sorted({r.method for r in sub}, key=lambda m: (not in_table_i(m), m))
             horizons = sorted({r.horizon for r in sub})
             digits = 2 if units == "px" else 3
             lines += [f"## Protocol `{protocol}`, {units}", ""]
             header = ["metric", "H"]
             for m in methods:
-                if protocol == "paper" and units == "px" and (m, "ade") in PAPER_TABLE_I:
+                if protocol == "paper" and units == "px" and in_table_i(m):
                     header.append(f"{m} (paper)")
                 header.append(m)
             lines.append("| " + " | ".join(header) + " |")
@@ -396,7 +388,7 @@ def table_markdown(table: list[TableRow], notes: dict[str, str] | None = None) -
                     cells = [metric.upper(), str(h)]
                     for m in methods:
                         row = index.get((protocol, m, metric, h, units))
-                        if protocol == "paper" and units == "px" and (m, "ade") in PAPER_TABLE_I:
+                        if protocol == "paper" and units == "px" and in_table_i(m):
                             pv = paper_value(protocol, m, metric, h, units)
                             cells.append("–" if math.isnan(pv) else f"{pv:.2f}")
                         cells.append(_cell(row, digits))
@@ -436,16 +428,3 @@ def rollout_notes(reused_rollout: dict[str, bool]) -> dict[str, str]:
         )
         for m, r in reused_rollout.items()
     }
-
-
-def table_from_outputs(folder: str | Path, config: Config) -> list[TableRow]:
-    """``table.csv`` of a reproduction folder recomputed from its exported files only:
-    ``predictions.csv.gz`` (ADE, FDE, collision rate) and, where present, ``samples.nc`` (the
-    sample-based rows, :func:`crowdgp.analysis.samples.sample_table_rows`), in that order."""
-    from crowdgp.analysis.samples import read_samples, sample_table_rows
-
-    folder = Path(folder)
-    table = table_from_file(folder / "predictions.csv.gz", config)
-    if (folder / "samples.nc").is_file():
-        table = table + sample_table_rows(read_samples(folder / "samples.nc"), config)
-    return table

@@ -124,7 +124,7 @@ class SocialForcePredictor:
         return Prediction(mean_px=world_to_pixel(world, crowd.homography))
 
 
-@register("constant_velocity")
+@register("constant_velocity", baseline=True)
 def build_constant_velocity(
     scene: Scene, split: Split, config: Config
 ) -> ConstantVelocityPredictor:
@@ -132,7 +132,7 @@ def build_constant_velocity(
     return ConstantVelocityPredictor()
 
 
-@register("social_force")
+@register("social_force", cost=1)
 def build_social_force(scene: Scene, split: Split, config: Config) -> SocialForcePredictor:
     """Nothing is fitted (the parameters were chosen once, see the module docstring).
 

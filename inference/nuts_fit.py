@@ -46,8 +46,7 @@ from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.inference.map_fit import AXES, InteractionFit, collapse_goal_data, log_marginal
-from crowdgp.inference.predictors import register
-from crowdgp.models.features import GoalData, Split
+from crowdgp.models.features import GoalData
 from crowdgp.models.gp import Collapsed, Hyper
 from crowdgp.models.interaction import interaction_model
 from crowdgp.scene import Scene
@@ -384,37 +383,3 @@ def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None,
                     target_accept=pick(target_accept, config.nuts_target_accept),
                     max_tree_depth=config.nuts_max_tree_depth, chain_method=chain_method, progress=progress,
                     trim=trim, workers=workers)
-
-
-@register("ours_nuts")
-def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior: str | xr.DataTree | NutsFit | None = None,
-                    fit: InteractionFit | None = None, num_draws: int | None = None):
-    """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).
-
-    Args:
-        posterior: a posterior file path (:mod:`crowdgp.inference.posterior_file`), its ``DataTree``, or a
-            :class:`NutsFit`; ``None`` samples one now with the defaults (slow: minutes).
-        fit: ignored (the registry passes the MAP fit to every ``ours*`` method); the training
-            data for "own+train" conditioning comes from the posterior file.
-        num_draws: ``K``; default ``min(config.num_samples, chains x draws)`` (one draw per
-            trajectory sample; with fewer draws than samples, sample ``s`` uses draw ``s mod K``).
-    """
-    from crowdgp.inference.ours_predictor import OursPredictor
-
-    del fit
-    if posterior is None:
-        posterior = run_nuts_fit(scene, config, progress=False)
-    if isinstance(posterior, NutsFit):
-        tree, point = posterior.posterior, posterior.fit
-    else:
-        if not isinstance(posterior, xr.DataTree):
-            from crowdgp.fileformat import check_data_hash
-            from crowdgp.inference.posterior_file import load_posterior
-
-            loaded = load_posterior(posterior)
-            check_data_hash(posterior, loaded.data_hash, scene.data_hash)
-            posterior = loaded.tree
-        tree, point = posterior, median_fit(posterior, jitter=config.jitter)
-    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
-    draws = hyper_draws(tree, min(num_draws or config.nuts_predict_draws or config.num_samples, total))
-    return OursPredictor(point, config, grid_mode="mean", name="ours_nuts", hyper_draws=draws)

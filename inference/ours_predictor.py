@@ -74,13 +74,53 @@ def _fit_for(scene: Scene, config: Config, fit: InteractionFit | None) -> Intera
     return fit if fit is not None else train(scene, config).fit
 
 
-@register("ours")
+#: Table I of Vemula et al. 2017 (pixels, the ``paper`` protocol, H = 1, 2, 5, 10, 20)
+TABLE_I_OURS = {"ade": (4.42, 6.14, 12.09, 21.52, 34.63), "fde": (4.42, 7.78, 19.77, 36.25, 54.2)}
+
+
+@register("ours", reads="fit", sampled=True, cost=3, published=TABLE_I_OURS, paper_model=True)
 def build_ours(scene: Scene, split: Split, config: Config, *, fit: InteractionFit | None = None) -> OursPredictor:
     """The paper's method; fits the model on ``split`` (the config's first pedestrians) if not given."""
     return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="mean", name="ours")
 
 
-@register("ours_frozen")
+@register("ours_frozen", reads="fit", cost=2)
 def build_ours_frozen(scene: Scene, split: Split, config: Config, *, fit: InteractionFit | None = None) -> OursPredictor:
     """Ablation: every agent's grid frozen at O_t (no interaction during the rollout)."""
     return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="frozen", name="ours_frozen")
+
+
+@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of="ours")
+def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior=None,
+                    fit: InteractionFit | None = None, num_draws: int | None = None):
+    """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).
+
+    Args:
+        posterior: a posterior file path (:mod:`crowdgp.inference.posterior_file`), its ``DataTree``, or a
+            :class:`NutsFit`; ``None`` samples one now with the defaults (slow: minutes).
+        fit: ignored; the training data for "own+train" conditioning comes from the posterior
+            file.
+        num_draws: ``K``; default ``min(config.num_samples, chains x draws)`` (one draw per
+            trajectory sample; with fewer draws than samples, sample ``s`` uses draw ``s mod K``).
+    """
+    import xarray as xr
+
+    from crowdgp.inference.nuts_fit import NutsFit, hyper_draws, median_fit, run_nuts_fit
+
+    del fit
+    if posterior is None:
+        posterior = run_nuts_fit(scene, config, progress=False)
+    if isinstance(posterior, NutsFit):
+        tree, point = posterior.posterior, posterior.fit
+    else:
+        if not isinstance(posterior, xr.DataTree):
+            from crowdgp.fileformat import check_data_hash
+            from crowdgp.inference.posterior_file import load_posterior
+
+            loaded = load_posterior(posterior)
+            check_data_hash(posterior, loaded.data_hash, scene.data_hash)
+            posterior = loaded.tree
+        tree, point = posterior, median_fit(posterior, jitter=config.jitter)
+    total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
+    draws = hyper_draws(tree, min(num_draws or config.nuts_predict_draws or config.num_samples, total))
+    return OursPredictor(point, config, grid_mode="mean", name="ours_nuts", hyper_draws=draws)

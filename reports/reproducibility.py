@@ -134,7 +134,8 @@ print(f"frame {frame}: {len(forecast.agent_ids)} agents; samples {forecast.sampl
 
 # %%
 from crowdgp.analysis.reproduce import DEFAULT_METHODS, reproduce
-from crowdgp.analysis.table import read_table_csv, table_csv, table_from_outputs
+from crowdgp.analysis.samples import table_from_outputs
+from crowdgp.analysis.table import read_table_csv, table_csv
 
 methods = ["ours", "constant_velocity"] if QUICK else list(DEFAULT_METHODS)
 protocols = ["paper"] if QUICK else ["paper", "full"]

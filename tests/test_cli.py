@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 import xarray as xr
 from crowdgp.analysis.evaluate import read_predictions
-from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file, table_from_outputs
+from crowdgp.analysis.samples import table_from_outputs
+from crowdgp.analysis.table import TABLE_COLUMNS, read_table_csv, table_csv, table_from_file
 from crowdgp.inference import training
 
 from crowdgp.cli import main

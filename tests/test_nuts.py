@@ -193,13 +193,12 @@ def eth_point_fit(eth_scene):
 @pytest.mark.parametrize("conditioning", ["own", "own+train"])
 def test_one_draw_posterior_predicts_like_map(eth_scene, eth_point_fit, conditioning):
     from crowdgp.inference.crowd import observe_crowd
-    from crowdgp.inference.nuts_fit import build_ours_nuts
-    from crowdgp.inference.ours_predictor import OursPredictor
+    from crowdgp.inference.ours_predictor import OursPredictor, build_ours_nuts
     from crowdgp.inference.predictors import REGISTRY
 
     split, fit = eth_point_fit
     config = Config(num_samples=8, conditioning=conditioning)
-    assert REGISTRY["ours_nuts"] is build_ours_nuts
+    assert REGISTRY["ours_nuts"].factory is build_ours_nuts
     nuts = build_ours_nuts(eth_scene, split, config, posterior=_one_draw_tree(fit.hyper, fit))
     assert nuts.name == "ours_nuts" and nuts.hyper.sigma_f.shape == (1,) + fit.hyper.sigma_f.shape
     map_pred = OursPredictor(fit, config)

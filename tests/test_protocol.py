@@ -28,8 +28,8 @@ from crowdgp.analysis.scenarios import (
     select_scenarios,
     write_scenarios,
 )
+from crowdgp.inference.ours_predictor import TABLE_I_OURS
 from crowdgp.analysis.table import (
-    PAPER_TABLE_I,
     TABLE_COLUMNS,
     compute_table,
     per_prediction,
@@ -529,7 +529,7 @@ def test_table_aggregation_by_hand():
     assert table[("paper", "fde")].value == pytest.approx(((2.5 + 4.0) / 2 + 10.0) / 2)
     assert table[("full", "ade")].value == pytest.approx((1.0 + 4.0) / 2)
     assert table[("full", "fde")].value == pytest.approx((1.0 + 6.0) / 2)
-    assert table[("paper", "ade")].paper_value == PAPER_TABLE_I[("ours", "ade")][1] == 6.14
+    assert table[("paper", "ade")].paper_value == TABLE_I_OURS["ade"][1] == 6.14
     assert math.isnan(table[("full", "ade")].paper_value)
     for r in table.values():
         assert r.ci_low <= r.value <= r.ci_high

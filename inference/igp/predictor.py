@@ -166,7 +166,11 @@ class IGPPredictor:
         return preds
 
 
-@register("igp")
+#: Table I of Vemula et al. 2017 (pixels, the ``paper`` protocol, H = 1, 2, 5, 10, 20)
+TABLE_I_IGP = {"ade": (3.42, 5.66, 15.75, 21.59, 41.51), "fde": (3.42, 7.12, 23.18, 38.75, 67.41)}
+
+
+@register("igp", cost=4, published=TABLE_I_IGP)
 def build_igp(scene: Scene, split: Split, config: Config) -> IGPPredictor:
     """IGP fitted on the training pedestrians ``split.train_ids`` (hyperparameters by type-II ML,
     the goal rule by training-set error; see :mod:`crowdgp.inference.igp.fit`)."""

@@ -95,7 +95,7 @@ def fit_motion_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Config,
                       use_speed_noise=opts.motion_speed_noise)
 
 
-@register("crowdgp")
+@register("crowdgp", sampled=True, cost=6)
 def build(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
           fit: ResidualFit | None = None, motion: MotionFit | None = None) -> MotionGPPredictor:
     """Fit on ``split.train_ids`` (frames before ``split.test_start_frame``) unless fits are given."""
@@ -154,7 +154,7 @@ def fit_motion_nuts_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Con
     return motion, post
 
 
-@register("crowdgp_nuts")
+@register("crowdgp_nuts", reads="motion_posterior", sampled=True, cost=8, full_bayes_of="crowdgp")
 def build_nuts(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
                fit: ResidualFit | None = None, motion: MotionFit | None = None,
                motion_posterior=None) -> MotionGPPredictor:

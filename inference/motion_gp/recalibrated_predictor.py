@@ -182,7 +182,7 @@ class RecalibratedPredictor:
         return Prediction(pred.mean_px, samples, pred.goal_posterior)
 
 
-@register("crowdgp_cal")
+@register("crowdgp_cal", sampled=True, cost=7)
 def build_cal(scene: Scene, split: Split, config: Config, *, options: RecalibrationOptions | None = None,
               **kw) -> RecalibratedPredictor:
     """``crowdgp`` (MAP) with online recalibration (``options``: default the config's
@@ -193,7 +193,8 @@ def build_cal(scene: Scene, split: Split, config: Config, *, options: Recalibrat
     return RecalibratedPredictor(build(scene, split, config, **kw), options, name="crowdgp_cal")
 
 
-@register("crowdgp_nuts_cal")
+@register("crowdgp_nuts_cal", reads="motion_posterior", sampled=True, cost=9,
+          full_bayes_of="crowdgp_cal")
 def build_nuts_cal(scene: Scene, split: Split, config: Config, *,
                    options: RecalibrationOptions | None = None, **kw) -> RecalibratedPredictor:
     """``crowdgp_nuts`` (the motion prior's posterior predictive) with online recalibration."""
