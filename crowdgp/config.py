@@ -16,18 +16,17 @@ import math
 from typing import Any
 
 from crowdgp.errors import ConfigError
-from crowdgp.models.motion_gp.options import MotionGPOptions, RecalibrationOptions, config_fields
 
 MEAN_FUNCTIONS = ("zero", "constant")
 PRIOR_MODES = ("flat", "weak")
 CONDITIONING = ("own", "own+train")
 IGP_POINT = ("map", "weighted_mean")
+#: crowdgp's GP target and rollout grid (:mod:`crowdgp.models.motion_gp.options`)
+MOTION_GP_TARGETS = ("residual", "velocity")
+MOTION_GP_GRID_MODES = ("per_sample", "mean")
 
 #: Original archive of the BIWI Walking Pedestrians dataset (ETH Computer Vision Lab).
 DEFAULT_FETCH_URL = "http://www.vision.ee.ethz.ch/datasets_extra/ewap_dataset_full.tgz"
-
-
-_MG, _RC = MotionGPOptions(), RecalibrationOptions()  # the defaults of crowdgp's model options
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,47 +103,47 @@ class Config:
     igp_heading_steps: int = 5
     igp_point: str = "map"
 
-    # --- crowdgp's model (beyond the paper; models/motion_gp/options.py documents each) --------
+    # --- crowdgp's model (beyond the paper; read by models/motion_gp/options.py) -------------
     #: K, steps averaged into the mean velocity (fold ADE: K = 3 best)
-    motion_gp_velocity_window: int = _MG.velocity_window
+    motion_gp_velocity_window: int = 3
     #: the GP's target: "residual" (v_s - u_s) or "velocity" (v_s)
-    motion_gp_target: str = _MG.target
+    motion_gp_target: str = "residual"
     #: grids and targets in the agent's heading frame (else image axes)
-    motion_gp_heading_frame: bool = _MG.heading_frame
+    motion_gp_heading_frame: bool = True
     #: which blocks enter the GP input (speed stays on when the other two are off)
-    motion_gp_use_grid: bool = _MG.use_grid
-    motion_gp_use_goal: bool = _MG.use_goal
-    motion_gp_use_speed: bool = _MG.use_speed
+    motion_gp_use_grid: bool = True
+    motion_gp_use_goal: bool = True
+    motion_gp_use_speed: bool = True
     #: "per_sample" (each Monte Carlo sample its own grid) or "mean" (the paper's line 8)
-    motion_gp_grid_mode: str = _MG.grid_mode
+    motion_gp_grid_mode: str = "per_sample"
     #: DTC inducing inputs (k-means centres of the training inputs)
-    motion_gp_num_inducing: int = _MG.num_inducing
+    motion_gp_num_inducing: int = 64
     #: multiplies the GP's predictive standard deviation in the rollout
-    motion_gp_noise_scale: float = _MG.noise_scale
+    motion_gp_noise_scale: float = 1.0
     #: latest own observed pairs used for goal inference
-    motion_gp_goal_pairs: int = _MG.goal_pairs
+    motion_gp_goal_pairs: int = 16
     #: added to K_ZZ's diagonal (px^2/step^2)
-    motion_gp_jitter: float = _MG.jitter
+    motion_gp_jitter: float = 1e-6
     #: the rollout's dynamics are the damped-velocity motion prior (else recent mean + GP draw)
-    motion_gp_motion: bool = _MG.motion
+    motion_gp_motion: bool = True
     #: L, observed positions the motion prior's Kalman filter reads
-    motion_gp_history_steps: int = _MG.history_steps
+    motion_gp_history_steps: int = 8
     #: the prior's innovations scale with the speed (kappa); per-agent pooled variance
     #: multipliers; observation noise scaling with the speed (kappa_r)
-    motion_gp_motion_speed: bool = _MG.motion_speed
-    motion_gp_motion_pool: bool = _MG.motion_pool
-    motion_gp_motion_speed_noise: bool = _MG.motion_speed_noise
+    motion_gp_motion_speed: bool = True
+    motion_gp_motion_pool: bool = True
+    motion_gp_motion_speed_noise: bool = False
     #: beta, the multiplier of the GP correction (0: the motion prior alone; 0.25 chosen on the
     #: training folds)
-    motion_gp_gp_gain: float = _MG.gp_gain
+    motion_gp_gp_gain: float = 0.25
     #: crowdgp_cal: n0, pseudo-windows of the Dirichlet-process prior map (10 on the folds)
-    recalibration_prior_count: float = _RC.prior_count
+    recalibration_prior_count: float = 10.0
     #: steps back from t within which a past window's truth must have been observed
-    recalibration_lookback: int = _RC.lookback
+    recalibration_lookback: int = 200
     #: each step's prior map is the previous step's (off on the folds: it over-corrects)
-    recalibration_chain: bool = _RC.chain
+    recalibration_chain: bool = False
     #: a past window counts when its history holds at least this many positions
-    recalibration_min_history: int = _RC.min_history
+    recalibration_min_history: int = 2
     # --- evaluation protocol (Sec. V) ---------------------------------------------------------
     scenario_size: int = 11
     num_scenarios: int = 5
@@ -201,13 +200,24 @@ class Config:
         _positive_int("full_frame_stride", self.full_frame_stride)
         _positive("collision_radius_m", self.collision_radius_m)
         _positive_int("bootstrap_samples", self.bootstrap_samples)
-        for key, (_, field) in config_fields().items():
-            _typed(key, getattr(self, key), field.type)
-        for options in (MotionGPOptions, RecalibrationOptions):
-            try:
-                options.from_config(self)
-            except ValueError as exc:
-                raise ConfigError(f"{options.prefix}*: {exc}") from None
+        for f in dataclasses.fields(self):
+            if f.name.startswith(("motion_gp_", "recalibration_")):
+                _typed(f.name, getattr(self, f.name), f.type)
+        _positive_int("motion_gp_velocity_window", self.motion_gp_velocity_window)
+        _choice("motion_gp_target", self.motion_gp_target, MOTION_GP_TARGETS)
+        _choice("motion_gp_grid_mode", self.motion_gp_grid_mode, MOTION_GP_GRID_MODES)
+        _positive_int("motion_gp_num_inducing", self.motion_gp_num_inducing)
+        _positive("motion_gp_noise_scale", self.motion_gp_noise_scale)
+        _positive_int("motion_gp_goal_pairs", self.motion_gp_goal_pairs)
+        _positive("motion_gp_jitter", self.motion_gp_jitter)
+        if self.motion_gp_history_steps < 2:
+            raise ConfigError(f"motion_gp_history_steps must be >= 2, got {self.motion_gp_history_steps}")
+        if not self.motion_gp_gp_gain >= 0:
+            raise ConfigError(f"motion_gp_gp_gain must be >= 0, got {self.motion_gp_gp_gain}")
+        _positive("recalibration_prior_count", self.recalibration_prior_count)
+        _positive_int("recalibration_lookback", self.recalibration_lookback)
+        if self.recalibration_min_history < 2:
+            raise ConfigError(f"recalibration_min_history must be >= 2, got {self.recalibration_min_history}")
 
     @property
     def cell_px(self) -> float:

@@ -149,8 +149,7 @@ def test_model_options_follow_the_config():
     ("recalibration_lookback", 0), ("recalibration_min_history", 1), ("recalibration_chain", "no"),
 ])
 def test_invalid_model_options_name_the_key(key, value):
-    prefix = key.split("_")[0]
-    with pytest.raises(ConfigError, match=prefix):
+    with pytest.raises(ConfigError, match=key):
         Config().replace(**{key: value})
 
 

@@ -2,10 +2,11 @@
 
 :class:`MotionGPOptions` (the motion prior, the GP correction and the rollout) and
 :class:`RecalibrationOptions` (``crowdgp_cal``) are what the jitted code takes as static
-arguments. A run sets them through :class:`~crowdgp.config.Config`, whose flat keys are the fields
-with a prefix (``motion_gp_gp_gain``, ``recalibration_prior_count``; settable by ``--set`` and
-saved in ``run.json``); :meth:`MotionGPOptions.from_config` reads them back. Each class validates
-its own fields, and ``Config`` calls that validation, so there is one rule per option.
+arguments. Their fields are :class:`~crowdgp.config.Config`'s keys without the prefix
+(``motion_gp_gp_gain`` -> ``MotionGPOptions.gp_gain``): ``Config`` holds the defaults and the
+validation, settable by ``--set`` and saved in ``run.json``; :meth:`~_ConfigKeys.from_config`
+reads them, and an options object built directly (the ablation's variants) is validated by the
+same rules.
 """
 
 from __future__ import annotations
@@ -13,8 +14,14 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
-TARGETS = ("residual", "velocity")
-GRID_MODES = ("per_sample", "mean")
+from crowdgp.config import Config
+
+_DEFAULTS = Config()
+
+
+def _default(key: str):
+    """The default of ``Config``'s ``key``."""
+    return getattr(_DEFAULTS, key)
 
 
 class _ConfigKeys:
@@ -29,6 +36,11 @@ class _ConfigKeys:
 
     def replace(self, **changes):
         return dataclasses.replace(self, **changes)
+
+    def __post_init__(self) -> None:
+        """The same rules as ``Config``'s (a ``ConfigError`` naming the key)."""
+        _DEFAULTS.replace(**{self.prefix + f.name: getattr(self, f.name)
+                             for f in dataclasses.fields(self)})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,36 +75,24 @@ class MotionGPOptions(_ConfigKeys):
 
     prefix: ClassVar[str] = "motion_gp_"
 
-    velocity_window: int = 3
-    target: str = "residual"
-    heading_frame: bool = True
-    use_grid: bool = True
-    use_goal: bool = True
-    use_speed: bool = True
-    grid_mode: str = "per_sample"
-    num_inducing: int = 64
-    noise_scale: float = 1.0
-    goal_pairs: int = 16
-    jitter: float = 1e-6
-    motion: bool = True
-    history_steps: int = 8
-    motion_speed: bool = True
-    motion_pool: bool = True
-    motion_speed_noise: bool = False
-    gp_gain: float = 0.25
+    velocity_window: int = _default("motion_gp_velocity_window")
+    target: str = _default("motion_gp_target")
+    heading_frame: bool = _default("motion_gp_heading_frame")
+    use_grid: bool = _default("motion_gp_use_grid")
+    use_goal: bool = _default("motion_gp_use_goal")
+    use_speed: bool = _default("motion_gp_use_speed")
+    grid_mode: str = _default("motion_gp_grid_mode")
+    num_inducing: int = _default("motion_gp_num_inducing")
+    noise_scale: float = _default("motion_gp_noise_scale")
+    goal_pairs: int = _default("motion_gp_goal_pairs")
+    jitter: float = _default("motion_gp_jitter")
+    motion: bool = _default("motion_gp_motion")
+    history_steps: int = _default("motion_gp_history_steps")
+    motion_speed: bool = _default("motion_gp_motion_speed")
+    motion_pool: bool = _default("motion_gp_motion_pool")
+    motion_speed_noise: bool = _default("motion_gp_motion_speed_noise")
+    gp_gain: float = _default("motion_gp_gp_gain")
 
-    def __post_init__(self) -> None:
-        if self.history_steps < 2 or self.gp_gain < 0:
-            raise ValueError(f"history_steps must be >= 2 and gp_gain >= 0, got "
-                             f"{self.history_steps}, {self.gp_gain}")
-        if self.velocity_window < 1:
-            raise ValueError(f"velocity_window must be >= 1, got {self.velocity_window}")
-        if self.target not in TARGETS:
-            raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
-        if self.grid_mode not in GRID_MODES:
-            raise ValueError(f"grid_mode must be one of {GRID_MODES}, got {self.grid_mode!r}")
-        if self.num_inducing < 1 or self.goal_pairs < 1 or not self.noise_scale > 0:
-            raise ValueError("num_inducing, goal_pairs must be >= 1 and noise_scale > 0")
 
     @property
     def speed_on(self) -> bool:
@@ -120,18 +120,11 @@ class RecalibrationOptions(_ConfigKeys):
 
     prefix: ClassVar[str] = "recalibration_"
 
-    prior_count: float = 10.0
-    lookback: int = 200
-    chain: bool = False
-    min_history: int = 2
+    prior_count: float = _default("recalibration_prior_count")
+    lookback: int = _default("recalibration_lookback")
+    chain: bool = _default("recalibration_chain")
+    min_history: int = _default("recalibration_min_history")
 
-    def __post_init__(self) -> None:
-        if not self.prior_count > 0:
-            raise ValueError(f"prior_count must be > 0, got {self.prior_count!r}")
-        if int(self.lookback) != self.lookback or self.lookback < 1:
-            raise ValueError(f"lookback must be an integer >= 1, got {self.lookback!r}")
-        if int(self.min_history) != self.min_history or self.min_history < 2:
-            raise ValueError(f"min_history must be an integer >= 2, got {self.min_history!r}")
 
 
 
