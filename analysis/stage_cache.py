@@ -27,21 +27,44 @@ from crowdgp.scene import sha256_file
 MANIFEST_DIR = ".stages"
 
 
+def package_sources(package: str = "crowdgp") -> list[tuple[str, Path]]:
+    """``(module name, file)`` of every module of ``package`` and its subpackages, recursively,
+    wherever each subpackage's folder is (the source tree maps ``crowdgp.models`` to ``models/``,
+    so the folders are found through each imported package's ``__path__``)."""
+    import importlib
+    import pkgutil
+
+    pkg = importlib.import_module(package)
+    out = [(package, Path(pkg.__file__))]
+    subpackages = {f"{package}.{name}" for name in _LAYERS} if package == "crowdgp" else set()
+    for info in pkgutil.iter_modules(pkg.__path__, package + "."):
+        if info.ispkg:
+            subpackages.add(info.name)
+        else:
+            out.append((info.name, Path(importlib.util.find_spec(info.name).origin)))
+    for name in sorted(subpackages):
+        out += package_sources(name)
+    return sorted(out)
+
+
+#: the layers under ``crowdgp`` whose folders sit beside it in a source tree (an editable install
+#: does not list them among ``crowdgp``'s modules)
+_LAYERS = ("models", "inference", "analysis")
+
+
+def _hash_sources(sources: list[tuple[str, Path]]) -> str:
+    digest = hashlib.sha256()
+    for name, path in sources:
+        digest.update(name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 @functools.lru_cache(maxsize=1)
 def source_hash() -> str:
-    """SHA-256 over the path and bytes of every ``.py`` file of the ``crowdgp`` package."""
-    import crowdgp
-
-    roots = [Path(p) for p in crowdgp.__path__]
-    for sub in ("models", "inference", "analysis"):
-        mod = __import__(f"crowdgp.{sub}", fromlist=["__path__"])
-        roots += [Path(p) for p in mod.__path__]
-    digest = hashlib.sha256()
-    for root in sorted(set(roots)):
-        for f in sorted(root.glob("*.py")):
-            digest.update(f.name.encode())
-            digest.update(f.read_bytes())
-    return digest.hexdigest()
+    """SHA-256 over the module name and bytes of every ``.py`` file of the ``crowdgp`` package,
+    recursively (:func:`package_sources`): an edit anywhere in the code invalidates every stage."""
+    return _hash_sources(package_sources())
 
 
 class StageCache:
