@@ -1,6 +1,6 @@
 """``crowdgp benchmark``: crowdgp against what a user would pick instead, side by side in one run.
 
-Targets (issue "performance"): medians after compilation, ratios from the same run, several
+Targets: medians after compilation, ratios from the same run, several
 repetitions with their spread. Timing never decides whether a test passes; each fast path is
 tested against its slow reference in the test suite.
 
@@ -214,7 +214,7 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False, warm_runs: in
     """``crowdgp reproduce`` end to end in fresh processes: first with an empty JAX compilation
     cache (a fresh machine: every program compiles), then ``warm_runs`` times with the cache that
     run filled (reruns; one with ``quick``); wall time, stage times and peak memory of each. The
-    target is judged on the median of the reruns, as the issue's targets are (medians *after
+    target is judged on the median of the reruns, as every target is (medians *after
     compilation*: the programs are read from the cache, while tracing and lowering still run),
     their min and max beside it (this machine's speed varies 1.5x within an hour, so one run says
     little); the first run is reported beside them."""

@@ -1,4 +1,4 @@
-"""The ``nuts`` entry of ``crowdgp benchmark`` (performance issue, target 2).
+"""The ``nuts`` entry of ``crowdgp benchmark`` (the second target).
 
 Two measurements:
 
@@ -9,7 +9,7 @@ Two measurements:
    every raw pair, same priors (:func:`crowdgp.models.interaction.sample_hyper`), same NUTS
    settings and seed. The GP is the one with the most training pairs. ESS/s = the smallest
    bulk ESS over the GP's parameters / wall time of ``MCMC.run`` (compilation included on both
-   sides, said so). Target: ratio >= 10. The issue times the dense reference on a short run
+   sides, said so). Target: ratio >= 10. The benchmark times the dense reference on a short run
    because in full it takes about half an hour; crowdgp's side of the judged ratio is the same GP
    in the full run below (its own sampler's ESS bulk / its seconds, compilation or the cache
    load included), and the ratio of the two short runs is reported beside it. With 2 x 200 draws
@@ -157,7 +157,7 @@ def judged_ess_ratio(full: dict, short: dict) -> dict:
 
 
 def bench_nuts(scene, config, *, quick: bool = False, posterior: str | Path | None = None) -> dict:
-    """The ``nuts`` result dict of ``benchmarks.json`` (keys of the performance issue)."""
+    """The ``nuts`` result dict of ``benchmarks.json`` (the keys of its target)."""
     from crowdgp.inference.nuts_fit import run_nuts_fit
 
     short = dict(num_chains=2, num_warmup=20, num_samples=20) if quick else {}

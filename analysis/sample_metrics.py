@@ -1,4 +1,4 @@
-"""Scores of a predictive *distribution* given by Monte Carlo samples (issue 5, beyond Table I).
+"""Scores of a predictive *distribution* given by Monte Carlo samples (beyond Table I).
 
 Written for one prediction (one agent, one ``t0``): ``samples (S, T, 2)`` sampled positions at
 steps ``1..T`` after ``t0`` and ``truth (T, 2)``, metres; only the first ``m <= T`` steps are scored

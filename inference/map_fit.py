@@ -151,7 +151,7 @@ def _starts(data_one: Collapsed, config: Config, rng: np.random.Generator) -> li
     u0 = _initial_point(data_one, num_cells, config.mean_function)
     # restart 1 (if any) from unit scales, the default start of scikit-learn's kernels (sigma_f =
     # sigma_n = 1 px/step, lengthscales 2): the other basin that the data-scaled start can miss
-    # (performance issue: on 2 of 8 ETH GPs scikit-learn's optimum was 0.05-0.08 nats higher);
+    # (without it, on 2 of 8 ETH GPs scikit-learn's optimum was 0.05-0.08 nats higher);
     # the rest from the data-scaled start jittered by N(0, 1) in log space
     unit = u0.copy()
     unit[0], unit[num_cells + 1] = 0.0, 0.0

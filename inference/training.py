@@ -1,6 +1,6 @@
 """From a scene to a fitted interaction model: split, pairs by true goal, MAP fit.
 
-Guards around the fit (issue 7, numerical edge cases):
+Guards around the fit (numerical edge cases):
 
 - no training pairs for a goal: :class:`~crowdgp.errors.DataError` from
   :func:`~crowdgp.models.features.pairs_by_goal` (raise ``num_train`` or drop the destination);

@@ -10,9 +10,8 @@ with its final heading: the smallest angle between the displacement of its last
 ``goal_heading_steps`` steps and the direction from its last position to the destination,
 measured in pixels; a pedestrian standing still over those steps gets its latest heading
 (:func:`heading_goal`). (Measured on ETH with this code: all four destinations get training data,
-20/13/5/12 pedestrians among the first 50, 1109 pairs, 191 distinct grids; the issue that asked
-for the rule quoted 20/12/5/13 and 1003 pairs. Without the standing-still rule argmax of zero
-cosines gave goal 0 to two standing pedestrians: 22/12/5/11. "Nearest destination to the last
+20/13/5/12 pedestrians among the first 50, 1109 pairs, 191 distinct grids. Without the
+standing-still rule argmax of zero cosines gave goal 0 to two standing pedestrians: 22/12/5/11. "Nearest destination to the last
 position" gives goal 0 none.)
 """
 

@@ -1,4 +1,4 @@
-"""Issue 6, the full run: MAP fit time and errors against the number of training pedestrians.
+"""The full run: MAP fit time and errors against the number of training pedestrians.
 
 Writes ``fit_time_scaling.csv``, ``training_size_errors.csv``, ``training_scaling.png`` and
 ``training_scaling.md`` (tables, conditions, what the data shows) into ``reports/benchmarks/``

@@ -1,4 +1,4 @@
-"""Issue 6: fit time and errors against the number of training pedestrians (the study's form and
+"""Fit time and errors against the number of training pedestrians (the study's form and
 its leakage guarantee; never its timing values beyond finite and positive)."""
 
 from __future__ import annotations

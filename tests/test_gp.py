@@ -49,7 +49,7 @@ gp_module = pytest.importorskip("sklearn.gaussian_process")
 kernels = pytest.importorskip("sklearn.gaussian_process.kernels")
 
 JITTER = Config().jitter
-RTOL = 1e-8  # float64 reference tolerance of the issue
+RTOL = 1e-8  # float64 reference tolerance
 
 
 # --------------------------------------------------------------------------- helpers

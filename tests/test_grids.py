@@ -548,7 +548,7 @@ def eth_split(eth_scene):
 
 
 def test_eth_true_goal_counts(eth_scene, eth_split):
-    # Measured with this code: [20, 13, 5, 12]. The issue text expected 20/12/5/13. Before the
+    # Measured with this code: [20, 13, 5, 12]. Before the
     # standing-still rule of heading_goal, argmax of all-zero cosines gave [22, 12, 5, 11].
     np.testing.assert_array_equal(eth_split.train_ids, eth_scene.ped_ids[:50])
     goals = true_goals(eth_scene, eth_split.train_ids, CONFIG.goal_heading_steps)

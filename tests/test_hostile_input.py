@@ -1,4 +1,4 @@
-"""Property-based campaign (hypothesis) on the ewap reader and the preprocessing (issue 7, sec. 1).
+"""Property-based campaign (hypothesis) on the ewap reader and the preprocessing.
 
 Every generated scene folder is read by :func:`crowdgp.scene.read_scene` and, when it reads, fed
 through the preprocessing (:mod:`crowdgp.models.features`: grids, training pairs, true goals,

@@ -226,7 +226,7 @@ def test_failed_first_write_leaves_nothing(tmp_path, fit, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-# --------------------------------------------------------------------------- hostile files (issue 7)
+# --------------------------------------------------------------------------- hostile files ----------
 
 
 def _rewrite(model_path, tmp_path, edit) -> str:

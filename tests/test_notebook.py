@@ -1,4 +1,4 @@
-"""The reproducibility notebook (issue 5): jupytext percent source -> ipynb -> executed by nbclient
+"""The reproducibility notebook: jupytext percent source -> ipynb -> executed by nbclient
 on the tiny configuration; every cell runs and the table it builds recomputes from its files.
 
 The execution takes ~2 min with JAX's compilation cache filled (more from an empty one), a fifth

@@ -1,4 +1,4 @@
-"""Numerical edge cases (issue 7, sec. 3): degenerate training data, bounds, tiny noise, float32.
+"""Numerical edge cases: degenerate training data, bounds, tiny noise, float32.
 
 The rule: the fit and the prediction stay finite, or fail with a clear message; no NaN reaches a
 table. What happens now, measured here:

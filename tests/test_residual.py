@@ -128,7 +128,7 @@ def _crowd(hist, robot=None, robot_goal=None):
 @pytest.fixture(scope="module")
 def small_fit():
     rng = np.random.default_rng(3)
-    opts = MotionGPOptions(num_inducing=8, motion=False)  # the first attempt's rollout
+    opts = MotionGPOptions(num_inducing=8, motion=False)  # the GP-only rollout
     d = opts.input_dim(CFG.num_cells)
     x = np.abs(rng.normal(size=(40, d)))
     y = rng.normal(scale=0.5, size=(40, 2))

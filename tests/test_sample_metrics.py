@@ -1,4 +1,4 @@
-"""Sample-based scores (issue 5): reference values against scipy and brute-force loops, invariants."""
+"""Sample-based scores: reference values against scipy and brute-force loops, invariants."""
 
 import numpy as np
 import pytest

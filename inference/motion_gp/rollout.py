@@ -18,7 +18,7 @@ frame, grid of each agent from the *simulated positions of the same sample* (``"
 their mean over samples (``"mean"``, the paper's line 8), ``y ~ N(mu, noise_scale^2 (var +
 sigma_n^2))``, ``v = u + R y``, ``z <- z + v``. All agents and samples in one ``vmap``; steps in a
 ``lax.scan``; jitted, padded shapes (agents to a power of two, pairs to ``goal_pairs``).
-That is the first attempt's rollout (``MotionGPOptions(motion=False)``).
+That is the GP-only rollout (``MotionGPOptions(motion=False)``).
 
 The default rollout (:func:`simulate_motion`, ``opts.motion``): each agent's state of the motion
 prior (:mod:`crowdgp.models.motion_gp.prior`) is drawn from the Kalman-filtered posterior of its

@@ -1,11 +1,11 @@
 """crowdgp's own interaction model: a GP on the *velocity change* in the agent's heading frame.
 
-In the default rollout (second attempt) this GP is a correction: its mean, times
+In the default rollout this GP is a correction: its mean, times
 ``MotionGPOptions.gp_gain``, bends the velocity of the damped-velocity motion prior
-(:mod:`crowdgp.models.motion_gp.prior`); its own noise is not used there. The first attempt
-(``MotionGPOptions(motion=False)``) used it alone, as described below.
+(:mod:`crowdgp.models.motion_gp.prior`); its own noise is not used there. The GP-only rollout
+(``MotionGPOptions(motion=False)``) uses it alone, as described below.
 
-Beyond the paper (project issue 8). The paper's GP maps an occupancy grid to a velocity with
+Beyond the paper. The paper's GP maps an occupancy grid to a velocity with
 time-independent noise, so a pedestrian's persistent speed and direction count as noise; constant
 velocity keeps exactly that and wins. Here the agent's own recent velocity is the mean function and
 the GP learns how neighbours, the goal and the speed bend the path away from it.

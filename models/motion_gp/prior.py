@@ -1,6 +1,6 @@
 """crowdgp's motion prior: a damped (Ornstein-Uhlenbeck) velocity process in the heading frame.
 
-Beyond the paper (project issue 8). Each target axis ``a`` (along the heading, lateral to it) of
+Beyond the paper. Each target axis ``a`` (along the heading, lateral to it) of
 one pedestrian is a discrete-time linear-Gaussian state-space model, steps of one frame (px):
 
 - preferred velocity ``u_{k+1} = u_k + w_u``, ``w_u ~ N(0, q_u)`` (persistence: a slow random walk);

@@ -1,4 +1,4 @@
-"""Online recalibration of a sampled predictive from the scene's own recent errors (issue 8).
+"""Online recalibration of a sampled predictive from the scene's own recent errors.
 
 Beyond the paper. A predictive distribution of a 2-D position is calibrated when the
 highest-density level of the truth, ``u``, is uniform on (0, 1): then the ``p`` region holds the
