@@ -22,11 +22,11 @@ def _plt():
     return plt
 
 
-def _save(fig, path: str | Path) -> Path:
+def _save(fig, path: str | Path, dpi: int = 120) -> Path:
     plt = _plt()
     path = Path(path)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
+        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
     return path
 
@@ -35,7 +35,11 @@ def _scene_axes(ax, scene):
     plt = _plt()
     if scene.reference_image is not None:
         img = plt.imread(scene.reference_image)
-        ax.imshow(img)
+        img = img.astype(np.float64) / (255.0 if img.dtype.kind in "ui" else 1.0)
+        if img.ndim == 3:  # luminance
+            img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
+        # a light photograph in 8 grey levels: the paths stand out, and the PNG stays small
+        ax.imshow(0.55 + 0.45 * np.round(img * 7) / 7, cmap="gray", vmin=0, vmax=1)
         ax.set_xlim(0, img.shape[1])
         ax.set_ylim(img.shape[0], 0)
     else:
@@ -71,7 +75,7 @@ def plot_forecast(scene, forecast, path: str | Path, *, max_clouds: int = 100) -
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(f"frame {forecast.frame}: {len(forecast.agent_ids)} agents, H = {h}, "
                  f"S = {forecast.samples_px.shape[0]}")
-    return _save(fig, path)
+    return _save(fig, path, dpi=100)
 
 
 def goal_direction_cells(goal_px, agent_px, grid_size: int) -> np.ndarray:
