@@ -663,7 +663,7 @@ DEFAULT_VARIANTS = {
     "+ GP correction x0.375": MotionGPOptions(gp_gain=0.375),
     "+ GP correction x0.5": MotionGPOptions(gp_gain=0.5),
     "+ GP correction x1": MotionGPOptions(gp_gain=1.0),
-    "first attempt (recent mean + GP draw)": MotionGPOptions(motion=False),
+    "GP only (recent mean + GP draw)": MotionGPOptions(motion=False),
     "crowdgp default + full Bayes (NUTS motion prior)": FullBayes(MotionGPOptions()),
     "crowdgp default + full Bayes (curvature-adjusted)": FullBayes(MotionGPOptions(), "curvature"),
     **{f"crowdgp default + recalibration n0={n0:g}{'' if chain else ' unchained'}":

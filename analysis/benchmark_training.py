@@ -1,4 +1,4 @@
-"""Issue 6: MAP fit time and prediction errors against the number of training pedestrians.
+"""MAP fit time and prediction errors against the number of training pedestrians.
 
 Two studies, both part of ``crowdgp benchmark --training-scaling`` (not targets: no pass/fail).
 

@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
          f"{', '.join(map(str, errors.horizons))}; folds (frames, pool, test pedestrians): {folds}; "
          f"dropped straddlers (ids): {straddlers}; wall {err_wall:.0f} s"),
     ]
-    lines = ["# Fit time and errors against the number of training pedestrians (issue 6)", "",
+    lines = ["# Fit time and errors against the number of training pedestrians", "",
              "## Conditions", ""] + [f"- {c}" for c in conditions] + [""]
     lines += bt.training_markdown(fit_study, errors, figure=paths["figure"].name)
     from crowdgp.atomic import write_text

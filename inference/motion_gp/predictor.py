@@ -2,7 +2,7 @@
 
 Fit on the split's training pedestrians (neighbours counted among them too, frames before the
 test part): the motion prior (:mod:`crowdgp.inference.motion_gp.prior_fit`) and, when the GP
-correction is on (``opts.gp_gain > 0``) or the first attempt's dynamics are asked for
+correction is on (``opts.gp_gain > 0``) or the GP-only dynamics are asked for
 (``opts.motion=False``), the heading-frame residual GP (:mod:`crowdgp.inference.motion_gp.correction_fit`).
 Then goal inference and the joint rollout of :mod:`crowdgp.inference.motion_gp.rollout`. The
 point prediction is the sample mean over ``config.num_samples`` samples.

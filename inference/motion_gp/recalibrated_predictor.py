@@ -1,4 +1,4 @@
-"""crowdgp with online recalibration: ``crowdgp_cal`` and ``crowdgp_nuts_cal`` (issue 8).
+"""crowdgp with online recalibration: ``crowdgp_cal`` and ``crowdgp_nuts_cal``.
 
 The wrapped method's samples are remapped (:mod:`crowdgp.models.motion_gp.recalibration`) so that their
 highest-density levels follow the distribution that the truth's levels had in the scene's

@@ -63,7 +63,7 @@ class MotionGPOptions(_ConfigKeys):
         jitter: added to K_ZZ's diagonal, px^2/step^2.
         motion: the rollout's dynamics are the damped-velocity motion prior of
             :mod:`crowdgp.models.motion_gp.prior` with the GP's mean as a correction (``False``:
-            the first attempt, velocity = recent mean + GP draw).
+            the GP-only rollout, velocity = recent mean + GP draw).
         history_steps: L, observed positions the motion prior's filter reads.
         motion_speed: the motion prior's innovations scale with the speed (``kappa``).
         motion_pool: each agent's variances carry its own partially pooled multiplier.
