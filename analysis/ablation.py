@@ -120,7 +120,7 @@ from numpy.typing import NDArray
 from crowdgp.analysis.evaluate import PROTOCOLS, evaluate, future_px, prediction_key
 from crowdgp.analysis.metrics import collision_flags, paired_bootstrap_ci
 from crowdgp.geometry import pixel_to_world
-from crowdgp.analysis.table import compute_table, per_prediction
+from crowdgp.analysis.table import GROUND_TRUTH, compute_table, per_prediction
 from crowdgp.config import Config
 from crowdgp.inference.baseline_predictors import ConstantVelocityPredictor
 from crowdgp.inference.crowd import observe_crowd
@@ -128,10 +128,13 @@ from crowdgp.inference.predictors import Prediction
 from crowdgp.inference.motion_gp.recalibrated_predictor import RecalibratedPredictor
 from crowdgp.models.motion_gp.options import RecalibrationOptions
 from crowdgp.inference.motion_gp.correction_fit import fit_on
-from crowdgp.inference.motion_gp.predictor import MotionGPPredictor, build, fit_motion_on
+from crowdgp.inference.motion_gp.predictor import MAP_METHOD, NUTS_METHOD, MotionGPPredictor, build, fit_motion_on
 from crowdgp.models.features import train_split
 from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.scene import Scene
+
+#: the reference of the paired differences
+BASELINE = ConstantVelocityPredictor.name
 
 LEVELS = (0.5, 0.9)
 #: MotionGPOptions fields that change the fit (the others only change the rollout)
@@ -387,7 +390,7 @@ def run_ablation(scene: Scene, config: Config,
                                                             adjustment=adjustment)
                         log(f"  motion NUTS fold {k}: {nuts_line(cache[nkey])}")
                     draws = prediction_draws(cache[nkey].tree, config)
-                method = "crowdgp_nuts" if full_bayes else "crowdgp"
+                method = NUTS_METHOD if full_bayes else MAP_METHOD
                 if recal is not None:
                     method += "_cal"
                 pred = MotionGPPredictor(gp, config, motion=motion, opts=opts, motion_draws=draws,
@@ -471,7 +474,7 @@ def final_test(scene: Scene, config: Config, opts: MotionGPOptions | None = None
     paired, coverage = {}, {}
     for protocol, ev in evals.items():
         table += compute_table(ev.rows, config)
-        paired.update(paired_differences(per_prediction(ev.rows), "crowdgp", "constant_velocity",
+        paired.update(paired_differences(per_prediction(ev.rows), MAP_METHOD, BASELINE,
                                          config))
         coverage.update(_coverage(scene, rec.calls, protocol, config))
     return table, paired, coverage, evals
@@ -509,7 +512,7 @@ def paired_differences(pp, method: str, baseline: str, config: Config) -> dict:
     return paired
 
 
-def paired_from_outputs(out_dir, methods, config: Config, baseline: str = "constant_velocity"):
+def paired_from_outputs(out_dir, methods, config: Config, baseline: str = BASELINE):
     """Paired differences against ``baseline`` recomputed from a ``reproduce`` folder's
     ``predictions.csv.gz``, plus its ``table.csv`` rows: ``(paired {method: dict}, table)``."""
     from pathlib import Path
@@ -523,7 +526,7 @@ def paired_from_outputs(out_dir, methods, config: Config, baseline: str = "const
     return paired, read_table_csv(out_dir / "table.csv")
 
 
-def paired_markdown(paired: dict, table, config: Config, baseline: str = "constant_velocity") -> str:
+def paired_markdown(paired: dict, table, config: Config, baseline: str = BASELINE) -> str:
     """Per protocol and method: ADE/FDE (px), the paired difference to ``baseline``, coverage of
     the 50% / 90% regions and the predicted-collision rate (both from ``table.csv``)."""
     idx = {(r.protocol, r.method, r.metric, r.horizon, r.units): r for r in table}
@@ -552,7 +555,7 @@ def paired_markdown(paired: dict, table, config: Config, baseline: str = "consta
     return "\n".join(lines)
 
 
-def paired_csv(paired: dict, baseline: str = "constant_velocity") -> str:
+def paired_csv(paired: dict, baseline: str = BASELINE) -> str:
     """``method,protocol,metric,horizon,units,diff,ci_low,ci_high`` of :func:`paired_from_outputs`."""
     out = ["method,protocol,metric,horizon,units,diff,ci_low,ci_high"]
     for method, pair in paired.items():
@@ -610,7 +613,7 @@ def final_csv(table, paired: dict, coverage: dict) -> str:
     ``paired`` (crowdgp - constant velocity), ``coverage`` (50/90)."""
     out = ["kind,protocol,method,metric,horizon,units,value,ci_low,ci_high"]
     for r in table:
-        if r.method in ("crowdgp", "constant_velocity", "ground_truth"):
+        if r.method in (MAP_METHOD, BASELINE, GROUND_TRUTH):
             out.append(f"table,{r.protocol},{r.method},{r.metric},{r.horizon},{r.units},"
                        f"{r.value:.6g},{r.ci_low:.6g},{r.ci_high:.6g}")
     for (protocol, metric, h, units), (d, lo, hi) in sorted(paired.items()):
@@ -633,8 +636,8 @@ def final_markdown(table, paired: dict, coverage: dict, config: Config) -> str:
         for h in config.horizons:
             cells = [str(h)]
             for metric in ("ade", "fde"):
-                a = idx.get((protocol, "crowdgp", metric, h, "px"))
-                b = idx.get((protocol, "constant_velocity", metric, h, "px"))
+                a = idx.get((protocol, MAP_METHOD, metric, h, "px"))
+                b = idx.get((protocol, BASELINE, metric, h, "px"))
                 d, lo, hi = paired[(protocol, metric, h, "px")]
                 cells += [f"{a.value:.2f}" if a else "", f"{b.value:.2f}" if b else "",
                           f"{d:+.2f} [{lo:+.2f}, {hi:+.2f}]"]
@@ -645,7 +648,7 @@ def final_markdown(table, paired: dict, coverage: dict, config: Config) -> str:
               "| H | crowdgp | constant velocity | true paths |", "|---|---|---|---|"]
     for h in config.horizons:
         vals = [idx.get(("full", m, "collision_rate", h, "fraction"))
-                for m in ("crowdgp", "constant_velocity", "ground_truth")]
+                for m in (MAP_METHOD, BASELINE, GROUND_TRUTH)]
         lines.append(f"| {h} | " + " | ".join(f"{v.value:.3f}" if v else "" for v in vals) + " |")
     return "\n".join(lines) + "\n"
 
@@ -681,60 +684,88 @@ DEFAULT_VARIANTS = {
 }
 
 
-def main(argv=None) -> None:  # pragma: no cover - the measurement behind the docstrings
-    """``python -m crowdgp.analysis.ablation SCENE_DIR [--final] [--samples 32] [--stride 3]
-    [--out reports/beyond] [--stem fold_ablation] [--variants a,b]``: the fold ablation
-    (``STEM.{md,csv}``) or, with
-    ``--final``, the one test run (``final_test.{md,csv}``)."""
-    import argparse
+#: the fold variants of ``crowdgp ablation --quick``: no NUTS, two fits per fold (seconds)
+QUICK_VARIANTS = (
+    "smoothed_cv_3 (no model)",
+    "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)",
+    "crowdgp default: motion prior + GP correction x0.25",
+)
+#: the config of the fold ablation on top of ``Config()`` (``crowdgp ablation``; not with ``--quick``)
+FOLD_DEFAULTS = {"num_samples": 32, "bootstrap_samples": 300, "nuts_warmup": 500, "nuts_draws": 500}
+#: the config of the one test run on top of ``Config()`` (``crowdgp ablation --final``)
+FINAL_DEFAULTS = {"num_samples": 32, "full_frame_stride": 1}
+#: every ``stride``-th fold frame (``crowdgp ablation``; ``--quick``: ``QUICK_STRIDE``)
+DEFAULT_STRIDE = 3
+QUICK_STRIDE = 40
+
+
+def select_variants(names=None) -> dict:
+    """``{name: variant}`` of :data:`DEFAULT_VARIANTS` for ``names`` (all when empty).
+
+    Raises:
+        ConfigError: a name that is not a variant (the message lists them).
+    """
+    from crowdgp.errors import ConfigError
+
+    names = list(names or DEFAULT_VARIANTS)
+    unknown = [n for n in names if n not in DEFAULT_VARIANTS]
+    if unknown:
+        raise ConfigError(f"unknown fold variant(s) {unknown}; the variants are {list(DEFAULT_VARIANTS)}")
+    return {n: DEFAULT_VARIANTS[n] for n in names}
+
+
+def write_fold_ablation(scene: Scene, config: Config, out_dir, *, variants=None,
+                        stride: int = DEFAULT_STRIDE, stem: str = "fold_ablation", log=print) -> list:
+    """The fold ablation of ``variants`` (names, default every variant) into
+    ``out_dir/STEM.{csv,md}``; returns the two paths."""
     from pathlib import Path
 
     from crowdgp.atomic import write_text
-    from crowdgp.scene import read_scene
 
-    ap = argparse.ArgumentParser(prog="python -m crowdgp.analysis.ablation")
-    ap.add_argument("scene")
-    ap.add_argument("--final", action="store_true")
-    ap.add_argument("--paired-from", metavar="DIR",
-                    help="no new predictions: paired differences to constant velocity of --methods, "
-                         "recomputed from a reproduce folder's predictions.csv.gz (STEM.{md,csv})")
-    ap.add_argument("--methods", default="crowdgp,crowdgp_nuts", help="methods of --paired-from")
-    ap.add_argument("--samples", type=int, default=32)
-    ap.add_argument("--stride", type=int, default=3)
-    ap.add_argument("--bootstrap", type=int, default=300)
-    ap.add_argument("--variants", default="", help="comma-separated subset of DEFAULT_VARIANTS")
-    ap.add_argument("--out", default="reports/beyond")
-    ap.add_argument("--stem", default="fold_ablation", help="file name of the fold tables")
-    ap.add_argument("--nuts-warmup", type=int, default=500, help="NUTS warm-up of FullBayes variants")
-    ap.add_argument("--nuts-draws", type=int, default=500, help="NUTS draws per chain")
-    args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
-    scene = read_scene(args.scene)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.paired_from:
-        import json
-
-        run = json.loads((Path(args.paired_from) / "run.json").read_text())
-        cfg = Config.from_dict(run["config"])
-        paired, table = paired_from_outputs(args.paired_from, args.methods.split(","), cfg)
-        write_text(out / f"{args.stem}.csv", paired_csv(paired))
-        write_text(out / f"{args.stem}.md", paired_markdown(paired, table, cfg))
-        return
-    if args.final:
-        cfg = Config(num_samples=args.samples, full_frame_stride=1)
-        table, paired, coverage, _ = final_test(scene, cfg)
-        write_text(out / "final_test.csv", final_csv(table, paired, coverage))
-        write_text(out / "final_test.md", final_markdown(table, paired, coverage, cfg))
-        return
-    cfg = Config(num_samples=args.samples, bootstrap_samples=args.bootstrap,
-                 nuts_warmup=args.nuts_warmup, nuts_draws=args.nuts_draws)
-    names = [v for v in args.variants.split(",") if v] or list(DEFAULT_VARIANTS)
-    rows = run_ablation(scene, cfg, {k: DEFAULT_VARIANTS[k] for k in names}, stride=args.stride,
-                        log=lambda m: print(m, flush=True))
-    write_text(out / f"{args.stem}.csv", fold_csv(rows))
-    write_text(out / f"{args.stem}.md", markdown(rows, "training folds") + "\n")
+    out = Path(out_dir)
+    rows = run_ablation(scene, config, select_variants(variants), stride=stride, log=log)
+    paths = [out / f"{stem}.csv", out / f"{stem}.md"]
+    write_text(paths[0], fold_csv(rows))
+    write_text(paths[1], markdown(rows, "training folds") + "\n")
+    return paths
 
 
-if __name__ == "__main__":  # pragma: no cover
-    main()
+def write_final_test(scene: Scene, config: Config, out_dir) -> list:
+    """The one test run (:func:`final_test`) into ``out_dir/final_test.{csv,md}``; returns the paths."""
+    from pathlib import Path
+
+    from crowdgp.atomic import write_text
+
+    out = Path(out_dir)
+    table, paired, coverage, _ = final_test(scene, config)
+    paths = [out / "final_test.csv", out / "final_test.md"]
+    write_text(paths[0], final_csv(table, paired, coverage))
+    write_text(paths[1], final_markdown(table, paired, coverage, config))
+    return paths
+
+
+def write_paired_from(run_dir, methods, out_dir, stem: str = "fold_ablation") -> list:
+    """Paired differences to constant velocity of ``methods``, recomputed from the reproduce
+    folder ``run_dir`` (its ``run.json`` config and ``predictions.csv.gz``), into
+    ``out_dir/STEM.{csv,md}``; returns the paths."""
+    import json
+    from pathlib import Path
+
+    from crowdgp.atomic import write_text
+
+    run = json.loads((Path(run_dir) / "run.json").read_text())
+    cfg = Config.from_dict(run["config"])
+    paired, table = paired_from_outputs(run_dir, list(methods), cfg)
+    out = Path(out_dir)
+    paths = [out / f"{stem}.csv", out / f"{stem}.md"]
+    write_text(paths[0], paired_csv(paired))
+    write_text(paths[1], paired_markdown(paired, table, cfg))
+    return paths
+
+
+if __name__ == "__main__":  # pragma: no cover - ``crowdgp ablation`` (crowdgp.cli) is the command
+    import sys
+
+    from crowdgp.cli import main
+
+    sys.exit(main(["ablation", *sys.argv[1:]]))

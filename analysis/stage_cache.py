@@ -27,7 +27,10 @@ from crowdgp.scene import sha256_file
 MANIFEST_DIR = ".stages"
 
 
-def package_sources(package: str = "crowdgp") -> list[tuple[str, Path]]:
+_ROOT = __name__.split(".")[0]  # the installed package
+
+
+def package_sources(package: str = _ROOT) -> list[tuple[str, Path]]:
     """``(module name, file)`` of every module of ``package`` and its subpackages, recursively,
     wherever each subpackage's folder is (the source tree maps ``crowdgp.models`` to ``models/``,
     so the folders are found through each imported package's ``__path__``)."""
@@ -36,7 +39,7 @@ def package_sources(package: str = "crowdgp") -> list[tuple[str, Path]]:
 
     pkg = importlib.import_module(package)
     out = [(package, Path(pkg.__file__))]
-    subpackages = {f"{package}.{name}" for name in _LAYERS} if package == "crowdgp" else set()
+    subpackages = {f"{package}.{name}" for name in _LAYERS} if package == _ROOT else set()
     for info in pkgutil.iter_modules(pkg.__path__, package + "."):
         if info.ispkg:
             subpackages.add(info.name)

@@ -34,6 +34,10 @@ from crowdgp.scene import Scene
 MOTION_WINDOW_STRIDE = 2
 
 
+#: the table names of the MAP fit and of the motion prior's full-Bayes twin
+MAP_METHOD, NUTS_METHOD = "crowdgp", "crowdgp_nuts"
+
+
 class MotionGPPredictor:
     """crowdgp with joint Monte Carlo rollouts (MAP, or full Bayes with ``motion_draws``).
 
@@ -50,7 +54,7 @@ class MotionGPPredictor:
     horizon_independent = True  # the first H steps of a rollout do not depend on H
 
     def __init__(self, fit: ResidualFit | None, config: Config, *, motion: MotionFit | None = None,
-                 opts: MotionGPOptions | None = None, name: str = "crowdgp",
+                 opts: MotionGPOptions | None = None, name: str = MAP_METHOD,
                  motion_draws: MotionParams | None = None):
         self.opts = opts if opts is not None else fit.opts
         if motion_draws is not None and not self.opts.motion:
@@ -95,7 +99,7 @@ def fit_motion_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Config,
                       use_speed_noise=opts.motion_speed_noise)
 
 
-@register("crowdgp", sampled=True, cost=6)
+@register(MAP_METHOD, sampled=True, cost=6)
 def build(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
           fit: ResidualFit | None = None, motion: MotionFit | None = None) -> MotionGPPredictor:
     """Fit on ``split.train_ids`` (frames before ``split.test_start_frame``) unless fits are given."""
@@ -154,7 +158,7 @@ def fit_motion_nuts_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Con
     return motion, post
 
 
-@register("crowdgp_nuts", reads="motion_posterior", sampled=True, cost=8, full_bayes_of="crowdgp")
+@register(NUTS_METHOD, reads="motion_posterior", sampled=True, cost=8, full_bayes_of=MAP_METHOD)
 def build_nuts(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
                fit: ResidualFit | None = None, motion: MotionFit | None = None,
                motion_posterior=None) -> MotionGPPredictor:
@@ -184,4 +188,4 @@ def build_nuts(scene: Scene, split: Split, config: Config, *, opts: MotionGPOpti
         tree = load_motion_posterior(tree)
         check_data_hash(motion_posterior, tree.attrs.get("data_sha256"), scene.data_hash)
     return MotionGPPredictor(base.fit, config, motion=base.motion, opts=base.opts,
-                             name="crowdgp_nuts", motion_draws=prediction_draws(tree, config))
+                             name=NUTS_METHOD, motion_draws=prediction_draws(tree, config))
