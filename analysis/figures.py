@@ -75,7 +75,7 @@ def plot_forecast(scene, forecast, path: str | Path, *, max_clouds: int = 100) -
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(f"frame {forecast.frame}: {len(forecast.agent_ids)} agents, H = {h}, "
                  f"S = {forecast.samples_px.shape[0]}")
-    return _save(fig, path, dpi=100)
+    return _save(fig, path, dpi=90)
 
 
 def goal_direction_cells(goal_px, agent_px, grid_size: int) -> np.ndarray:
