@@ -1,111 +1,15 @@
-"""Training-only selection folds, calibration, the ablation table and the one final test run.
+"""Training-only selection folds, calibration, the ablation table and the final test run.
 
-Folds (:func:`training_folds`): the training pedestrians (the first ``num_train``, in order of
-first appearance) are cut into ``num_folds`` contiguous blocks, i.e. by time. Fold ``k`` fits on
-the other blocks and predicts, at every ``stride``-th frame before the test part where a held-out
-pedestrian is observed now and one step before, the crowd ``observe_crowd(scene, t0,
-universe=train_ids)``; only the held-out pedestrians are scored, against their true future (a
-training track ends before the test part, so no test-part frame is read). Constant velocity is
-scored on the same (pedestrian, ``t0``, ``H``) predictions; differences carry a paired
-pedestrian-cluster bootstrap interval (:func:`crowdgp.analysis.metrics.paired_bootstrap_ci`).
+Folds (:func:`training_folds`): the first ``num_train`` pedestrians cut by time into contiguous
+blocks; fold ``k`` fits on the other blocks and predicts its held-out pedestrians at every
+``stride``-th frame before the test part, against constant velocity on the same predictions
+(paired pedestrian-cluster bootstrap, :func:`crowdgp.analysis.metrics.paired_bootstrap_ci`).
+Calibration (:func:`gaussian_hdr_inside`): Gaussian-HDR coverage of the samples at step ``H``;
+``kde50`` / ``kde90`` are ``table.csv``'s KDE coverage. Final test (:func:`final_test`):
+``crowdgp`` and ``constant_velocity`` on both protocols, once. Command: ``crowdgp ablation``.
 
-Calibration (:func:`gaussian_hdr_inside`): at each step the samples' mean and covariance define a
-Gaussian; the truth lies in its ``p`` highest-density region when its squared Mahalanobis distance
-is at most ``-2 log(1 - p)`` (the chi-square(2) quantile). Coverage at ``H`` is the fraction of
-predictions whose truth at step ``H`` (or at the track's last scored step) is inside. The
-``kde50`` / ``kde90`` columns are ``table.csv``'s coverage instead (the truth's level under the
-samples' Gaussian KDE, :mod:`crowdgp.analysis.sample_metrics`): the two agree for Gaussian-shaped
-samples and differ for the recalibrated ones, whose radii no longer are.
-
-Final test (:func:`final_test`): :func:`crowdgp.analysis.evaluate.evaluate` with ``crowdgp`` and
-``constant_velocity`` on both protocols, once; the crowdgp predictor is wrapped to keep its
-samples for the coverage.
-
-Second attempt (this version; ``reports/beyond/`` holds the tables and CSVs). ``crowdgp`` is now
-the damped-velocity motion prior of :mod:`crowdgp.models.motion_gp.prior` (a Kalman filter over
-the last L = 8 observed positions in the heading frame, preferred velocity + decaying deviation,
-speed-scaled and partially pooled per-agent variances, MAP of the composite marginal predictive
-likelihood), with the heading-frame GP of the first attempt as an optional correction of the
-velocity (``gp_gain``). Measured on the same folds (2 folds, every 3rd frame, S = 32, 300
-bootstrap resamples; pooled px, (variant - constant velocity) [paired 95%]):
-
-=====================================  ====================  ====================  ====================
-variant                                H=2 ADE / FDE         H=5 ADE / FDE         H=20 ADE / FDE
-=====================================  ====================  ====================  ====================
-constant velocity (reference)          3.73 / 4.80           6.56 / 10.56          15.92 / 31.58
-smoothed CV, K=3 (no model)            -0.62 / -0.82         -0.86 / -1.16         -0.92 [-1.71,-0.06] /
-                                                                                   -0.98 [-2.57,+0.75]
-motion prior, no speed/pool, L=8       -0.59 / -0.85         -0.89 / -1.27         -1.14 [-1.95,-0.24] /
-(phi/q/r only; first prototype)                                                    -1.34 [-2.94,+0.50]
-motion prior + speed scaling           -0.60 / -0.82         -0.93 / -1.35         -1.34 [-2.21,-0.42] /
-                                                                                   -1.74 [-3.43,+0.06]
-+ per-agent pooling (gp_gain 0)        -0.63 / -0.87         -0.98 / -1.45         -1.41 [-2.18,-0.58] /
-                                                                                   -1.87 [-3.45,-0.12]
-**default**: + GP correction x0.25     -0.72 [-0.94,-0.47] / -1.30 [-1.76,-0.84] / -3.07 [-4.26,-2.00] /
-                                       -1.01 [-1.33,-0.66]   -2.14 [-2.90,-1.35]   -6.10 [-8.60,-3.54]
-+ GP correction x1                     -0.64 / -0.87         -0.84 / -0.97         +0.49 [-1.66,+3.19] /
-                                                                                   +3.02 [-1.91,+9.58]
-+ GP correction x0.5                   -0.73 / -1.01         -1.20 / -1.77         -1.79 [-3.37,-0.12] /
-                                                                                   -2.61 [-6.15,+1.54]
-=====================================  ====================  ====================  ====================
-
-Choice: the GP correction with gain 0.25 (``MotionGPOptions.gp_gain``): every ADE and FDE interval
-at H >= 2 below zero (as for the motion prior alone), and better than the motion prior alone at
-every H (ADE 3.01 / 5.26 / 8.47 / 12.85 px at H = 2 / 5 / 10 / 20 against 3.10 / 5.58 / 9.36 /
-14.51); gain 0.5 is worse than 0.25 at H >= 5 and its FDE interval at H = 20 crosses zero (the
-along-track deviation barely decays, phi ~ 1, so the correction accumulates). Coverage (50 / 90)
-of the default at H = 1, 2, 5, 10, 20: 0.71/0.90, 0.63/0.86, 0.56/0.87, 0.55/0.86, 0.53/0.86;
-predicted-collision rate at H = 20: 0.028 against constant velocity's 0.040 (0.006 vs 0.040 at
-H = 10). The motion prior alone (gp_gain 0): coverage 0.71/0.91, 0.60/0.87, 0.58/0.86,
-0.54/0.87, 0.53/0.87; collisions 0.023 vs 0.040 at H = 20. Pooling (same two fit starts with
-and without it) brought the 50% region from 0.63/0.61/0.56/0.55 at H = 2..20 to
-0.60/0.58/0.54/0.53 and the FDE interval at H = 20 from [-3.43, +0.06] to [-3.45, -0.12].
-Speed-scaled observation noise (``motion_speed_noise``) moved the 50% region closer to nominal
-(0.61/0.55/0.51/0.49) but lost 0.1-0.3 px of ADE at H >= 5 and its FDE interval at H = 20 crosses
-zero (+0.50): not taken. Every number of every variant:
-``reports/beyond/fold_ablation.md`` / ``.csv`` (``python -m crowdgp.analysis.ablation SCENE``).
-The first prototype row (no speed scaling, no pooling, in ``/tmp`` before the CLI existed) was
-fitted from one L-BFGS-B start; fold 0's fits of the later rows sit in a second likelihood mode
-(white lateral velocity jitter, phi ~ 0.01, small lateral observation noise) that the best of
-:data:`crowdgp.inference.motion_gp.prior_fit.STARTS` keeps.
-
-What did not reach the target on the folds: the 50% region is too wide at short horizons (default:
-0.71 at H = 1, 0.63 at H = 2, 0.56 at H = 5 for nominal 0.50; within 5 points from H = 10); the
-90% region is within 5 points at every H (0.86 - 0.90).
-
-First attempt (kept as ``MotionGPOptions(motion=False)``), measured last session on the same folds
-(ADE px, (variant - constant velocity) with its paired 95% interval; cov50/cov90 the Gaussian-HDR
-coverage at step H):
-
-===============================  =====================  =====================  =====================
-variant                          H=2                    H=5                    H=20
-===============================  =====================  =====================  =====================
-constant velocity (reference)    3.73                   6.56                   15.92
-smoothed CV, K=3 (no model)      3.11 -0.62 [-.81,-.41] 5.70 -0.86 [-1.23,-.51] 15.00 -0.92 [-1.71,-.06]
-crowdgp default                  3.41 -0.31 [-.56,-.05] 6.10 -0.45 [-.96,+.05]  15.53 -0.39 [-2.44,+1.86]
-  cov50 / cov90                  0.60 / 0.87            0.59 / 0.89            0.60 / 0.91
-- grid input                     3.35 [-.73,-.04]       6.27 [-.94,+.56]       18.93 [-1.11,+7.37]
-- goal input                     3.45 [-.59,+.03]       6.14 [-1.07,+.16]      15.43 [-2.80,+1.80]
-===============================  =====================  =====================  =====================
-
-The first attempt's one test run (S = 32, full_frame_stride = 1; ADE px crowdgp / CV, paired 95%):
-``paper`` H=2 3.53/4.00 [-0.67,-0.11], H=20 16.16/19.59 [-4.97,-0.78] (below CV at every H; the
-ADE interval at H=10 and FDE at H=5, 10 reach above 0); ``full`` H=2 4.01/3.91 [-0.00,+0.20],
-H=20 23.54/19.55 [+2.78,+5.18] (worse than CV from H=5). Coverage (50/90) at H=20: 0.32/0.65
-(paper), 0.30/0.63 (full): too narrow at long horizons. Collision rate at H=20: 0.071 vs 0.056.
-
-The test part has therefore been seen once before this version was chosen: the second test run
-(``final_test`` with this version's defaults, ``reports/beyond/final_test.md``) is a second look
-at it, not an untouched hold-out; the choices above were made on the training folds only.
-
-The second test run (defaults: motion prior + GP x0.25; S = 32, full_frame_stride = 1; px,
-crowdgp / CV, paired 95%): ``paper`` below CV at every H in ADE and FDE with every interval below
-zero (H=2 ADE 3.35/4.00 [-0.86,-0.38], H=20 16.75/19.59 [-4.47,-1.45], FDE H=20 35.80/41.12
-[-9.15,-2.31]); ``full`` ADE below CV with the interval below zero up to H=10 (H=2 3.45/3.91
-[-0.54,-0.36], H=10 11.50/12.11 [-0.94,-0.23]), a tie at H=20 (19.57/19.55 [-0.70,+0.74]); FDE
-below up to H=5, H=10 [-1.06,+0.50], H=20 42.58/41.25 [-0.43,+3.21]. Coverage (50/90) at H=20:
-0.40/0.69 (paper), 0.32/0.64 (full) — calibrated on the folds, too narrow on the (harder) test
-part. Predicted-collision rate no higher than CV's at every H (H=20: 0.048 vs 0.056).
+The choices these measurements made, with their numbers: ``docs/choices.md``; every table and
+CSV, with the commands that wrote them: ``reports/beyond/``.
 """
 
 from __future__ import annotations
