@@ -266,7 +266,7 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
         assert key in run, key
     # figures named relative to the folder, so run.json stays true when it is moved or committed
     assert run["figures"] and all((out_dir / f).is_file() and "/" not in f for f in run["figures"])
-    # the sample-based rows of issue 5 for the sampling method only
+    # the sample-based rows (NLL, minADE, coverage, ...) for the sampling method only
     sample_metrics = {"nll", "min_ade_20", "min_fde_20", "coverage_50", "coverage_90", "energy", "goal_accuracy"}
     assert {r.metric for r in table if r.method == "ours"} >= sample_metrics
     assert not {r.metric for r in table if r.method == "constant_velocity"} & sample_metrics
@@ -285,7 +285,7 @@ def test_reproduced_table_recomputes_from_predictions(reproduced):
     assert table_csv(table_from_file(out_dir / "predictions.csv.gz", config)) == table_csv(point_rows)
 
 
-# --- faults mid-run, resume, byte-identical reruns (issue 7) -------------------------------------
+# --- faults mid-run, resume, byte-identical reruns -----------------------------------------------
 
 
 def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduced, eth_dir, work):
