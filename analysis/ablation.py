@@ -17,7 +17,6 @@ from __future__ import annotations
 import time
 from typing import NamedTuple
 
-import jax
 import numpy as np
 from numpy.typing import NDArray
 
@@ -588,11 +587,11 @@ DEFAULT_VARIANTS = {
 }
 
 
-#: the fold variants of ``crowdgp ablation --quick``: no NUTS, two fits per fold (seconds)
+#: the fold variants of ``crowdgp ablation --quick``: no GP, no NUTS, one motion fit per fold
+#: (about 15 s; the GP correction's fits would add about 30 s on two cores)
 QUICK_VARIANTS = (
     "smoothed_cv_3 (no model)",
     "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)",
-    "crowdgp default: motion prior + GP correction x0.25",
 )
 #: the config of the fold ablation on top of ``Config()`` (``crowdgp ablation``; not with ``--quick``)
 FOLD_DEFAULTS = {"num_samples": 32, "bootstrap_samples": 300, "nuts_warmup": 500, "nuts_draws": 500}

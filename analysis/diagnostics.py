@@ -29,7 +29,6 @@ RHAT_MAX = 1.01
 ESS_MIN = 400
 BFMI_MIN = 0.3
 SCALARS = ("sigma_f", "sigma_n", "mean")
-DEFAULT_DIR = Path("reports") / "diagnostics"
 
 
 class DiagnosticsReport(NamedTuple):
@@ -167,7 +166,7 @@ def _save(pc, path: Path) -> Path:
     return path
 
 
-def diagnostics_report(tree: xr.DataTree, out_dir: str | Path = DEFAULT_DIR, *, goal: int | None = None,
+def diagnostics_report(tree: xr.DataTree, out_dir: str | Path, *, goal: int | None = None,
                        axis: str = "x", ci_prob: float = 0.94) -> DiagnosticsReport:
     """Write ``diagnostics.md`` and its figures into ``out_dir``.
 

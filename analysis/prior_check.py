@@ -112,8 +112,8 @@ def plot_prior_check(check: PriorCheck, path: str | Path, *, clip: float = 60.0)
     return path
 
 
-def run_prior_check(scene, config, out_path: str | Path = Path("reports") / "diagnostics" / "prior_check.png",
-                    *, num_samples: int = 200, seed: int = 0) -> tuple[Path, PriorCheck]:
+def run_prior_check(scene, config, out_path: str | Path, *, num_samples: int = 200,
+                    seed: int = 0) -> tuple[Path, PriorCheck]:
     """The paper's training split of ``scene`` -> prior predictive figure at ``out_path``."""
     from crowdgp.inference.map_fit import collapse_goal_data
     from crowdgp.models.features import pairs_by_goal, train_split

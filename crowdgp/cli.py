@@ -1,6 +1,8 @@
-"""The ``crowdgp`` command: ``data``, ``fit``, ``predict``, ``reproduce``, ``benchmark``.
+"""The ``crowdgp`` command: ``data``, ``fit``, ``predict``, ``reproduce``, ``benchmark``, ``ablation``.
 
-Argument parsing lives here only; every subcommand calls library functions.
+Argument parsing lives here only; every subcommand calls library functions. A command writes
+only its outputs: the files and folders its ``--out`` (and ``--figure``, ``--reports``) name, and
+what it documents beside them.
 """
 
 from __future__ import annotations
@@ -18,8 +20,12 @@ from crowdgp.errors import CrowdGPError
 REPORTS = Path("reports")
 
 
-def _load_config(args: argparse.Namespace) -> Config:
+def _load_config(args: argparse.Namespace, defaults: dict | None = None) -> Config:
+    """``Config()`` (``quick_config()`` with ``--quick``), then ``defaults`` (a command's own
+    defaults), then ``--config`` and ``--set``."""
     config = quick_config() if getattr(args, "quick", False) else Config()
+    if defaults:
+        config = config.replace(**defaults)
     if getattr(args, "config", None):
         config = config.replace(**json.loads(Path(args.config).read_text()))
     overrides = {}
@@ -96,6 +102,26 @@ def cmd_data_info(args) -> int:
 
 
 # --- fit -----------------------------------------------------------------------------------------
+#: ``--out`` of ``crowdgp fit`` when none is given
+FIT_OUT = {"ours": "model.nc", "crowdgp": "crowdgp_model.nc"}
+
+
+def figure_paths(out: str | Path, reports: str | Path | None) -> dict[str, Path]:
+    """Where ``crowdgp fit`` writes its figures: beside the ``--out`` file, named after it
+    (``<stem>_lengthscales.png``, ``<stem>_training_tracks.png``, the folder
+    ``<stem>_diagnostics/`` of ``--inference nuts`` with its ``prior_check.png``), or, with
+    ``--reports DIR``, ``DIR/lengthscales.png``, ``DIR/training_tracks.png``, ``DIR/diagnostics/``."""
+    out = Path(out)
+    if reports is None:
+        folder, prefix = out.parent, f"{out.stem}_"
+    else:
+        folder, prefix = Path(reports), ""
+    diagnostics = folder / f"{prefix}diagnostics"
+    return {"lengthscales": folder / f"{prefix}lengthscales.png",
+            "training_tracks": folder / f"{prefix}training_tracks.png",
+            "diagnostics": diagnostics, "prior_check": diagnostics / "prior_check.png"}
+
+
 def cmd_fit(args) -> int:
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales, plot_training_tracks
     from crowdgp.inference.training import train
@@ -103,6 +129,17 @@ def cmd_fit(args) -> int:
     from crowdgp.models.features import true_goals
 
     config = _load_config(args)
+    if args.method == "crowdgp":
+        for flag, name in (("mean_function", "--mean-function"), ("prior", "--prior")):
+            if getattr(args, flag):
+                raise CrowdGPError(f"{name} is an option of --method ours (crowdgp's model options are "
+                                   "the config's motion_gp_* keys: --set motion_gp_KEY=VALUE)")
+        if args.inference != "map":
+            raise CrowdGPError("--inference nuts is for --method ours; crowdgp's motion-prior posterior is "
+                               "sampled by `crowdgp reproduce --inference nuts` (motion_posterior.nc)")
+        if args.reports is not None:
+            raise CrowdGPError("--reports is for --method ours: `crowdgp fit --method crowdgp` writes its "
+                               "model file only")
     if args.mean_function:
         config = config.replace(mean_function=args.mean_function)
     if args.prior:
@@ -112,6 +149,10 @@ def cmd_fit(args) -> int:
         if getattr(args, flag, None) is not None:
             config = config.replace(**{key: getattr(args, flag)})
     scene = _scene(args, config)
+    if args.method == "crowdgp":
+        from crowdgp.commands import fit_motion_gp
+
+        return fit_motion_gp(args.out or FIT_OUT["crowdgp"], scene, config)
     if args.inference == "nuts":
         return _fit_nuts(args, scene, config)
     print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior) on the first "
@@ -121,12 +162,12 @@ def cmd_fit(args) -> int:
     elapsed = time.perf_counter() - t0
     print(hyperparameter_table(trained.fit, scene.destinations_px))
     print(f"fit time: {elapsed:.2f} s (including JAX compilation)")
-    out = save_model(args.out, trained.fit, config, scene.data_hash, scene.destinations_px)
+    out = save_model(args.out or FIT_OUT["ours"], trained.fit, config, scene.data_hash, scene.destinations_px)
     print(f"model written to {out}")
-    reports = Path(args.reports)
-    fig = plot_lengthscales(trained.fit, reports / "lengthscales.png", scene.destinations_px)
+    paths = figure_paths(out, args.reports)
+    fig = plot_lengthscales(trained.fit, paths["lengthscales"], scene.destinations_px)
     goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps)
-    tracks = plot_training_tracks(scene, trained.split.train_ids, goals, reports / "training_tracks.png")
+    tracks = plot_training_tracks(scene, trained.split.train_ids, goals, paths["training_tracks"])
     print(f"figures: {fig}, {tracks}")
     return 0
 
@@ -142,11 +183,12 @@ def _fit_nuts(args, scene, config) -> int:
           f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "
           f"target acceptance {config.nuts_target_accept}", flush=True)
     nf = run_nuts_fit(scene, config, progress=not args.no_progress, workers=_jobs(args))
-    out = Path(args.out if args.out != "model.nc" else "posterior.nc")
+    out = Path(args.out if args.out not in (None, "model.nc") else "posterior.nc")
     save_posterior(out, nf.posterior, config, scene.data_hash, scene.destinations_px)
     print(f"sampling time: {nf.wall_seconds:.1f} s (compilation included); posterior written to {out}")
-    report = diagnostics_report(nf.posterior, Path(args.reports) / "diagnostics")
-    prior, _ = run_prior_check(scene, config, Path(args.reports) / "diagnostics" / "prior_check.png")
+    paths = figure_paths(out, args.reports)
+    report = diagnostics_report(nf.posterior, paths["diagnostics"])
+    prior, _ = run_prior_check(scene, config, paths["prior_check"])
     for w in report.warnings:
         print(f"WARNING: {w}")
     if not report.warnings:
@@ -174,15 +216,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(info)
     info.set_defaults(func=cmd_data_info)
 
-    fit = sub.add_parser("fit", help="fit the per-goal GP interaction model (MAP / type-II ML)")
+    fit = sub.add_parser("fit", help="fit the per-goal GP interaction model (MAP / type-II ML), or "
+                                     "crowdgp's model (--method crowdgp)")
     _add_common(fit)
-    fit.add_argument("--out", metavar="FILE", default="model.nc", help="model file to write (netCDF)")
+    fit.add_argument("--method", choices=("ours", "crowdgp"), default="ours",
+                     help="ours: the paper's per-goal GP interaction model (default); crowdgp: crowdgp's "
+                          "model (motion prior MAP + GP correction when motion_gp_gp_gain > 0), fitted as "
+                          "the crowdgp method of `crowdgp reproduce` fits it")
+    fit.add_argument("--out", metavar="FILE", default=None,
+                     help="model file to write (netCDF; default model.nc, crowdgp_model.nc with --method "
+                          "crowdgp, posterior.nc with --inference nuts)")
     fit.add_argument("--mean-function", choices=("zero", "constant"))
     fit.add_argument("--prior", choices=("flat", "weak"), help="flat = type-II ML (the paper); weak = MAP")
-    fit.add_argument("--reports", metavar="DIR", default=str(REPORTS), help="folder for the figures")
+    fit.add_argument("--reports", metavar="DIR", default=None,
+                     help="folder for the figures of --method ours (default: beside --out, named after it: "
+                          "<stem>_lengthscales.png, <stem>_training_tracks.png, and with --inference nuts "
+                          "the folder <stem>_diagnostics/ with prior_check.png; with --reports DIR: "
+                          "DIR/lengthscales.png, DIR/training_tracks.png, DIR/diagnostics/)")
     fit.add_argument("--inference", choices=("map", "nuts"), default="map",
                      help="map: point estimate (the paper); nuts: full posteriors (writes posterior.nc "
-                          "and <reports>/diagnostics/)")
+                          "and its diagnostics folder, see --reports)")
     fit.add_argument("--chains", type=int, help="NUTS chains per GP (config nuts_chains, 4)")
     fit.add_argument("--warmup", type=int, help="NUTS warmup iterations per chain (config nuts_warmup, 1000)")
     fit.add_argument("--draws", type=int, help="NUTS kept draws per chain (config nuts_draws, 1000)")
@@ -213,14 +266,20 @@ def _lazy(dotted: str):
 
 def _predict_args(p):
     _add_common(p)
-    p.add_argument("--model", metavar="FILE", help="model file from `crowdgp fit` (default: fit first)")
+    p.add_argument("--method", choices=("ours", "crowdgp"), default="ours",
+                   help="ours: the paper's interaction model (default); crowdgp: crowdgp's model (motion "
+                        "prior + GP correction)")
+    p.add_argument("--model", metavar="FILE", help="model file from `crowdgp fit` of the same --method "
+                                                  "(default: fit first)")
     p.add_argument("--frame", type=int, required=True, help="prediction frame t")
     p.add_argument("--horizon", type=int, default=20, help="steps to predict (default 20)")
     p.add_argument("--robot", type=int, help="id of the pedestrian who is the robot")
     p.add_argument("--robot-goal", type=int, help="the robot's destination index (0-based row of destinations.txt)")
     p.add_argument("--samples", type=int, help="Monte Carlo samples S (default: config, 100)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
-    p.add_argument("--grid-mode", choices=("mean", "per_sample", "frozen"), default="mean")
+    p.add_argument("--grid-mode", choices=("mean", "per_sample", "frozen"), default=None,
+                   help="--method ours: occupancy grids of the rollout (default mean, the paper); crowdgp's "
+                        "model keeps its own (the config's motion_gp_grid_mode)")
     p.add_argument("--out", metavar="FILE", default="prediction.nc", help="netCDF output")
     p.add_argument("--figure", metavar="FILE", help="figure path (default: beside --out, .png)")
 
@@ -262,12 +321,44 @@ def _benchmark_args(p):
     p.add_argument("--repeats", type=int, default=5)
 
 
+def _ablation_args(p):
+    _add_common(p)
+    p.add_argument("scene", nargs="?", metavar="SCENE", help="scene folder (the same as --data)")
+    p.add_argument("--final", action="store_true",
+                   help="the one test run of crowdgp's default on the test part (final_test.{md,csv}) "
+                        "instead of the fold ablation")
+    p.add_argument("--paired-from", metavar="DIR",
+                   help="no new predictions: paired differences to constant velocity of --methods, "
+                        "recomputed from a reproduce folder's predictions.csv.gz (STEM.{md,csv})")
+    p.add_argument("--methods", default="crowdgp,crowdgp_nuts",
+                   help="comma-separated methods of --paired-from (default crowdgp,crowdgp_nuts)")
+    p.add_argument("--samples", type=int, help="Monte Carlo samples (default 32; --quick: the config's)")
+    p.add_argument("--stride", type=int,
+                   help="every STRIDE-th prediction frame of a fold (default 3; --quick: 40)")
+    p.add_argument("--bootstrap", type=int, help="bootstrap samples of the intervals (default 300; --quick: "
+                                                 "the config's)")
+    p.add_argument("--variants", default="",
+                   help="comma-separated names of the fold variants (default: every variant of "
+                        "crowdgp.analysis.ablation.DEFAULT_VARIANTS; --quick: smoothed constant velocity and "
+                        "the motion prior alone, QUICK_VARIANTS)")
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "beyond"),
+                   help="output folder (default reports/beyond)")
+    p.add_argument("--stem", default="fold_ablation", help="file name of the fold tables")
+    p.add_argument("--nuts-warmup", type=int,
+                   help="NUTS warm-up of the full-Bayes variants (default 500; --quick: the config's)")
+    p.add_argument("--nuts-draws", type=int, help="NUTS draws per chain (default 500; --quick: the config's)")
+    p.add_argument("--no-progress", action="store_true", help="no line per variant")
+
+
 _LATER: list[tuple[str, str, str]] = [
     ("benchmark", "crowdgp.commands.cmd_benchmark", "time crowdgp against scikit-learn and a NumPy loop"),
     ("reproduce", "crowdgp.commands.cmd_reproduce", "fit, evaluate every method on both protocols, write Table I"),
     ("predict", "crowdgp.commands.cmd_predict", "goal posteriors and joint trajectory samples at one frame"),
+    ("ablation", "crowdgp.commands.cmd_ablation",
+     "crowdgp's model choices on time folds of the training pedestrians (or --final: the one test run)"),
 ]
-_LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args}
+_LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args,
+                     "ablation": _ablation_args}
 
 
 def main(argv: list[str] | None = None) -> int:
