@@ -14,7 +14,8 @@ from scipy.stats import lognorm, multivariate_normal, norm
 
 from crowdgp.config import Config
 from crowdgp.inference.crowd import Crowd
-from crowdgp.inference.motion_gp.correction_fit import ResidualPairs, fit_residual, mean_velocity
+from crowdgp.inference.motion_gp.correction_fit import ResidualPairs, fit_residual
+from crowdgp.models.motion_gp.inputs import mean_velocity
 from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
 from crowdgp.inference.motion_gp.rollout import residual_features, simulate_residual
 from crowdgp.models import kernels
@@ -186,7 +187,7 @@ def test_gaussian_hdr_coverage_is_nominal():
 
 # --- the motion prior (models/motion_gp/prior.py) ------------------------------------------------
 
-from crowdgp.inference.motion_gp.prior_fit import frame_of_history  # noqa: E402
+from crowdgp.models.motion_gp.inputs import frame_of_history  # noqa: E402
 from crowdgp.inference.motion_gp.rollout import motion_features, simulate_motion  # noqa: E402
 from crowdgp.models.motion_gp import prior as rm  # noqa: E402
 

@@ -1,7 +1,6 @@
 """Fitting and predicting with crowdgp's own model (:mod:`crowdgp.models.motion_gp`).
 
 - :mod:`.prior_fit`: training windows of the observed past and the MAP fit of the motion prior;
-  :func:`~.prior_fit.frame_of_history` is the one map from an observed past to the model's frame;
 - :mod:`.prior_nuts`: NUTS of the motion prior on the magnitude-adjusted composite likelihood and
   its posterior file (``motion_posterior.nc``);
 - :mod:`.correction_fit`: training pairs and the MAP fit of the GP correction;

@@ -27,6 +27,7 @@ from numpyro.infer.util import log_density
 
 from crowdgp.config import Config
 from crowdgp.models.features import true_goals
+from crowdgp.models.motion_gp.inputs import mean_velocity
 from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
     GPHyper,
@@ -67,14 +68,6 @@ class ResidualFit(NamedTuple):
     @property
     def hyper(self) -> GPHyper:
         return self.predictor.hyper
-
-
-def mean_velocity(vel: NDArray, window: int) -> NDArray:
-    """``(T-1, 2)`` steps -> ``(T-1, 2)``: row ``s`` is the mean of steps ``s-window+1 .. s``."""
-    c = np.cumsum(np.vstack([np.zeros((1, 2)), vel]), axis=0)
-    idx = np.arange(1, len(vel) + 1)
-    lo = np.maximum(idx - window, 0)
-    return (c[idx] - c[lo]) / (idx - lo)[:, None]
 
 
 def residual_pairs(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: MotionGPOptions,

@@ -26,7 +26,7 @@ import scipy.optimize
 from numpy.typing import NDArray
 from numpyro.infer.util import log_density
 
-from crowdgp.models.motion_gp.correction import MIN_SPEED
+from crowdgp.models.motion_gp.inputs import frame_of_history
 from crowdgp.models.motion_gp.prior import MotionParams, motion_model, params_from_sites
 from crowdgp.scene import Scene
 
@@ -50,31 +50,6 @@ class MotionFit(NamedTuple):
     objective: float
     converged: bool
     num_windows: int
-
-
-def frame_of_history(z: NDArray, history_steps: int, velocity_window: int,
-                     heading_frame: bool = True) -> tuple[NDArray, NDArray, NDArray, NDArray, float]:
-    """Heading frame and filter input of one observed run ``z (T, 2)`` px ending at ``z_t``.
-
-    Returns ``(h (2,), n (2,), hist (L, 2), mask (L,), speed)``: unit heading of the mean of the last
-    ``min(K, T-1)`` steps (image x axis when slower than ``MIN_SPEED`` or ``heading_frame`` is
-    off) and its normal; the last ``L`` positions relative to ``z_t`` as ``(along, lateral)``,
-    left-padded (mask false) when the run is shorter; the mean's speed px/step. Requires ``T >= 2``.
-    """
-    z = np.asarray(z, np.float64)
-    if len(z) < 2:
-        raise ValueError(f"frame_of_history: need at least 2 positions, got {len(z)}")
-    k = min(velocity_window, len(z) - 1)
-    u = (z[-1] - z[-1 - k]) / k
-    speed = float(np.hypot(*u))
-    h = u / speed if (heading_frame and speed > MIN_SPEED) else np.array([1.0, 0.0])
-    n = np.array([-h[1], h[0]])
-    rel = z[-history_steps:] - z[-1]
-    hist = np.zeros((history_steps, 2))
-    mask = np.zeros(history_steps, bool)
-    hist[history_steps - len(rel):] = np.stack([rel @ h, rel @ n], -1)
-    mask[history_steps - len(rel):] = True
-    return h, n, hist, mask, speed
 
 
 def motion_windows(scene: Scene, ped_ids: NDArray, *, history_steps: int, velocity_window: int,

@@ -7,7 +7,7 @@ recent past. The past is what the crowd object already holds (observed positions
 - **windows** (:func:`past_windows`): every agent of the crowd (predicted or gone) and every
   observed position ``z_j`` of it that has a later observed position in the same contiguous run;
   the window's history is the run up to ``z_j`` (the motion prior's input, in ``z_j``'s heading
-  frame, :func:`crowdgp.inference.motion_gp.prior_fit.frame_of_history`), its future the run's
+  frame, :func:`crowdgp.models.motion_gp.inputs.frame_of_history`), its future the run's
   next ``H`` positions, all at or before ``t``;
 - **levels** (:func:`past_levels`): at each step ``k`` the level of the observed ``z_{j+k}`` under
   the motion prior's closed-form predictive (its MAP, the same reference the remap uses);
@@ -50,7 +50,7 @@ def _runs(observed: NDArray[np.bool_]) -> list[tuple[int, int]]:
 def run_windows(z: NDArray[np.float64], ends: NDArray[np.int64], opts: MotionGPOptions,
                 horizon: int) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
     """The windows of one observed run ``z (m, 2)`` px ending at the positions ``ends (W,)``
-    (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.inference.motion_gp.prior_fit.frame_of_history`
+    (local indices, ``1 <= e <= m - 2``): what :func:`~crowdgp.models.motion_gp.inputs.frame_of_history`
     gives for ``z[: e + 1]`` and the next ``horizon`` positions of the run, for every ``e`` at once.
 
     Returns ``hist (W, L, 2)``, ``hist_mask (W, L)``, ``speed (W,)``, ``future (W, H, 2)``,

@@ -41,8 +41,7 @@ from numpy.typing import NDArray
 
 from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import FAR_AWAY, bucket
-from crowdgp.inference.motion_gp.correction_fit import mean_velocity
-from crowdgp.inference.motion_gp.prior_fit import frame_of_history
+from crowdgp.models.motion_gp.inputs import frame_of_history, mean_velocity
 from crowdgp.models.motion_gp.correction import (
     DTCPredictor,
     assemble_input,

@@ -5,8 +5,11 @@ paper's GP as a correction, and online recalibration of its samples.
   filter over the observed history and the closed-form predictive moments; the NumPyro
   ``motion_model`` whose observed site is the composite likelihood of training windows.
 - :mod:`.correction`: the heading-frame GP on the velocity change (DTC sparse GP, SE-ARD); its
-  mean, times ``gp_gain``, bends the prior's velocity. :class:`MotionGPOptions` holds the family's
-  options (``Config``'s ``motion_gp_*`` keys).
+  mean, times ``gp_gain``, bends the prior's velocity.
+- :mod:`.inputs`: an agent's observed past -> the model's inputs (mean velocity, heading frame,
+  the filter's history), shared by training and prediction;
+- :mod:`.options`: :class:`~.options.MotionGPOptions` and :class:`~.options.RecalibrationOptions`,
+  read from ``Config``'s ``motion_gp_*`` / ``recalibration_*`` keys;
 - :mod:`.recalibration`: HDR levels under a Gaussian reference, the Dirichlet-process calibration
   map and the radial remap of the samples (``crowdgp_cal``).
 

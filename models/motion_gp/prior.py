@@ -14,7 +14,7 @@ State ``s = (p, u, d)``: ``s_{k+1} = F s_k + w``, ``F = [[1, 1, phi], [0, 1, 0],
 
 The frame: positions relative to ``z_t`` (the prediction frame's position) in the heading frame of
 the mean of the last ``K`` observed steps, which depends on the observed past only
-(:func:`crowdgp.inference.motion_gp.prior_fit.frame_of_history`).
+(:func:`crowdgp.models.motion_gp.inputs.frame_of_history`).
 
 History: a Kalman filter over the last ``L`` observed positions (:func:`kalman_filter`) with
 diffuse position and preferred-velocity priors (``DIFFUSE`` px^2, px^2/step^2) and the stationary
