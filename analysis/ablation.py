@@ -664,11 +664,3 @@ def write_paired_from(run_dir, methods, out_dir, stem: str = "fold_ablation") ->
     write_text(paths[0], paired_csv(paired))
     write_text(paths[1], paired_markdown(paired, table, cfg))
     return paths
-
-
-if __name__ == "__main__":  # pragma: no cover - ``crowdgp ablation`` (crowdgp.cli) is the command
-    import sys
-
-    from crowdgp.cli import main
-
-    sys.exit(main(["ablation", *sys.argv[1:]]))
