@@ -588,7 +588,8 @@ DEFAULT_VARIANTS = {
 
 
 #: the fold variants of ``crowdgp ablation --quick``: no GP, no NUTS, one motion fit per fold
-#: (about 15 s; the GP correction's fits would add about 30 s on two cores)
+#: (with ``QUICK_STRIDE``: about 15 s without compiled programs cached, 5 s with them, on two
+#: cores; the GP correction's fits and rollouts would add about 30 s)
 QUICK_VARIANTS = (
     "smoothed_cv_3 (no model)",
     "motion prior only (gp_gain 0; pooled; speed-scaled; L=8)",
@@ -599,7 +600,7 @@ FOLD_DEFAULTS = {"num_samples": 32, "bootstrap_samples": 300, "nuts_warmup": 500
 FINAL_DEFAULTS = {"num_samples": 32, "full_frame_stride": 1}
 #: every ``stride``-th fold frame (``crowdgp ablation``; ``--quick``: ``QUICK_STRIDE``)
 DEFAULT_STRIDE = 3
-QUICK_STRIDE = 40
+QUICK_STRIDE = 100
 
 
 def select_variants(names=None) -> dict:

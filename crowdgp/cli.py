@@ -334,7 +334,7 @@ def _ablation_args(p):
                    help="comma-separated methods of --paired-from (default crowdgp,crowdgp_nuts)")
     p.add_argument("--samples", type=int, help="Monte Carlo samples (default 32; --quick: the config's)")
     p.add_argument("--stride", type=int,
-                   help="every STRIDE-th prediction frame of a fold (default 3; --quick: 40)")
+                   help="every STRIDE-th prediction frame of a fold (default 3; --quick: 100)")
     p.add_argument("--bootstrap", type=int, help="bootstrap samples of the intervals (default 300; --quick: "
                                                  "the config's)")
     p.add_argument("--variants", default="",

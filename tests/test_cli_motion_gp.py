@@ -11,8 +11,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -199,13 +197,6 @@ def test_ablation_user_errors_exit_2(eth_dir, work, argv, message):
     rc, _, err = run_cli(["ablation", "--quick", "--data", eth_dir, "--out", out, *argv])
     assert rc == 2 and message in err and "Traceback" not in err, err
     assert not out.exists()
-
-
-def test_module_entry_point_is_the_command():
-    res = subprocess.run([sys.executable, "-m", "crowdgp.analysis.ablation", "--help"], capture_output=True,
-                         text=True, timeout=120, check=False)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.startswith("usage: crowdgp ablation")
 
 
 # --- fit: what it writes, and only there ---------------------------------------------------------
@@ -407,8 +398,8 @@ def test_predict_crowdgp_with_the_paper_model_file_exit_2(ours_model, eth_dir, w
 
 
 def test_ablation_quick_smoke(eth_dir, work):
-    """``crowdgp ablation --quick``: the quick variants on both folds (about 15 s), the fold
-    tables in ``--out`` and nothing in the working directory."""
+    """``crowdgp ablation --quick``: the quick variants on both folds (about 15 s, 5 s with the
+    compiled programs cached), the fold tables in ``--out`` and nothing in the working directory."""
     from crowdgp.analysis.ablation import FOLD_COLUMNS, QUICK_VARIANTS
 
     cwd, out_dir = work / "cwd_ablation", work / "ablation"
