@@ -7,7 +7,9 @@ from pathlib import Path
 
 import jax
 
-from crowdgp.cli import _jobs, _load_config, _scene
+from crowdgp.arguments import jobs as _jobs
+from crowdgp.arguments import load_config as _load_config
+from crowdgp.arguments import scene as _scene
 from crowdgp.errors import CrowdGPError, ModelFileError
 from crowdgp.provenance import stamp
 

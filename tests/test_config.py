@@ -154,7 +154,8 @@ def test_invalid_model_options_name_the_key(key, value):
 
 
 def test_model_options_are_set_from_the_command_line():
-    from crowdgp.cli import build_parser, _load_config
+    from crowdgp.arguments import load_config as _load_config
+    from crowdgp.cli import build_parser
 
     args = build_parser().parse_args(["reproduce", "--set", "motion_gp_gp_gain=0.5",
                                       "--set", "recalibration_chain=true"])
