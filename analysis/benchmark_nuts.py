@@ -164,9 +164,10 @@ def bench_nuts(scene, config, *, quick: bool = False, posterior: str | Path | No
     ratio = ess_per_second(scene, config, **short)
     if posterior is not None:
         from crowdgp.inference.posterior_file import load_posterior
+        from crowdgp.scene import sha256_file
 
         tree = load_posterior(posterior).tree
-        source = f"posterior file {posterior}"
+        source = f"posterior file {Path(posterior).name} (sha256 {sha256_file(posterior)[:12]})"
     else:
         cfg = config.replace(nuts_chains=2, nuts_warmup=20, nuts_draws=20) if quick else config
         tree = run_nuts_fit(scene, cfg, progress=False).posterior

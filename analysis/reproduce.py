@@ -126,7 +126,7 @@ def _posterior_file(stages, cache, stage: str, label: str, what: str, target: Pa
         if src.resolve() != target.resolve():
             with atomic_path(target) as tmp:
                 shutil.copyfile(src, tmp)
-        stages.note(label, f"{what} read from {src}")
+        stages.note(label, f"{what} read from {src.name} (sha256 {sha256_file(target)[:12]})")
         return
     key = cache.key(stage)
     if cache.lookup(stage, key) is not None:
@@ -346,7 +346,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
 
     run = stamp(config, scene.data_hash)
     run.update(
-        scene=str(scene.source),
+        scene=scene.source.name,  # the data hash identifies it; no machine path
         methods=methods,
         protocols=list(protocols),
         inference=inference,
@@ -359,7 +359,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         peak_memory_mib=round(max(resource.getrusage(who).ru_maxrss for who in
                                   (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024, 1),
         jobs=jobs,
-        compile_cache=compile_cache.active(),
+        compile_cache="on" if compile_cache.active() else "off",
         scored_pairs={k: n for p in payloads.values() for k, n in p["num_pairs"].items()},
         sample_predictions=sample_counts,
         sample_frame_stride=config.sample_frame_stride,

@@ -81,7 +81,7 @@ class Config:
     predict_seed: int = 0
 
     # --- full Bayes (NUTS over the hyperparameters of every GP; ``--inference nuts``) ----------
-    #: chains per GP, warmup and kept draws per chain (the performance issue's 4 x (1000 + 1000))
+    #: chains per GP, warmup and kept draws per chain (4 x (1000 + 1000), the NUTS benchmark's target)
     nuts_chains: int = 4
     nuts_warmup: int = 1000
     nuts_draws: int = 1000

@@ -75,8 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     paths = bt.write_training_outputs(out, fit_study, errors)
     m = machine()
-    command = "OPENBLAS_NUM_THREADS=1 .venv/bin/python reports/training_scaling.py " + " ".join(
-        a for a in (argv if argv is not None else sys.argv[1:]))
+    given = list(argv if argv is not None else sys.argv[1:])
+    given = [Path(a).name if i and given[i - 1] == "--data" else a for i, a in enumerate(given)]
+    command = "OPENBLAS_NUM_THREADS=1 .venv/bin/python reports/training_scaling.py " + " ".join(given)
     straddlers = "; ".join(f"fold {f['index']}: {f['straddlers']} ({', '.join(map(str, f['straddler_ids']))})"
                            for f in errors.folds)
     dirty = " + uncommitted changes" if _git("status", "--porcelain") else ""
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
          f"{load0[0]:.1f} at the start, {load1[0]:.1f} after the fit-time study, {load2[0]:.1f} at the end); "
          f"`fit_map` with {args.threads} thread(s), `OPENBLAS_NUM_THREADS=1`"),
         "versions: " + ", ".join(f"{k} {v}" for k, v in package_versions().items()),
-        (f"scene: {scene.source} ({scene.num_peds} pedestrians, {len(scene.frames)} frames "
+        (f"scene: {scene.source.name} ({scene.num_peds} pedestrians, {len(scene.frames)} frames "
          f"{scene.frames[0]}..{scene.frames[-1]}), data sha256 {scene.data_hash[:12]}"),
         ("config: the paper's defaults (`Config()`: M = 4, 80 px window, constant mean, flat prior, "
          f"{config.map_restarts} L-BFGS-B restarts, S = {config.num_samples}, "
