@@ -130,6 +130,20 @@ def check_checksum(attrs, path: str | Path, digest: Callable[[], str]) -> None:
         raise ModelFileError(f"{Path(path)}: content checksum mismatch: the file was modified or damaged")
 
 
+def read_config(attrs, path: str | Path):
+    """The :class:`~crowdgp.config.Config` a file was made with (its ``config`` attribute, JSON).
+
+    Raises:
+        ModelFileError: the attribute is missing, not JSON, or not a valid config.
+    """
+    from crowdgp.config import Config
+
+    try:
+        return Config.from_json(attrs["config"])
+    except (KeyError, TypeError, ValueError) as exc:  # ConfigError and JSONDecodeError are ValueErrors
+        raise ModelFileError(f"{Path(path)}: invalid config attribute ({exc})") from None
+
+
 def check_data_hash(path: str | Path, found, expected: str) -> None:
     """A posterior read from ``path`` was sampled on this scene's data: its recorded SHA-256
     ``found`` equals ``expected``; else ``sampled on data <found>, this scene is <expected>``."""

@@ -8,7 +8,6 @@ truncated, tampered or incompatible file gets a clear :class:`~crowdgp.errors.Mo
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -16,8 +15,15 @@ import numpy as np
 import xarray as xr
 
 from crowdgp.config import Config
-from crowdgp.fileformat import check_checksum, check_header, content_hash, read_netcdf, write_netcdf
-from crowdgp.errors import ConfigError, ModelFileError
+from crowdgp.fileformat import (
+    check_checksum,
+    check_header,
+    content_hash,
+    read_config,
+    read_netcdf,
+    write_netcdf,
+)
+from crowdgp.errors import ModelFileError
 from crowdgp.inference.map_fit import AXES, InteractionFit
 from crowdgp.models.gp import Collapsed, Hyper
 from crowdgp.provenance import netcdf_attrs
@@ -150,10 +156,7 @@ def load_model(path: str | Path) -> LoadedModel:
     check_header(ds.attrs, path, what="model", tag=("kind", KIND), description="interaction model",
                  version=FORMAT_VERSION, advice="refit it")
     check_checksum(ds.attrs, path, lambda: content_hash(ds))
-    try:
-        config = Config.from_json(ds.attrs["config"])
-    except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    config = read_config(ds.attrs, path)
     _validate(ds, path)
     j = jnp.asarray
     hyper = Hyper(*(j(ds[name].values) for name in _HYPER))

@@ -19,7 +19,6 @@ tampered or incompatible file raises :class:`~crowdgp.errors.ModelFileError`. It
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import NamedTuple
 
@@ -27,8 +26,15 @@ import numpy as np
 import xarray as xr
 
 from crowdgp.config import Config
-from crowdgp.fileformat import check_checksum, check_header, check_present, read_netcdf, write_netcdf
-from crowdgp.errors import ConfigError, ModelFileError
+from crowdgp.fileformat import (
+    check_checksum,
+    check_header,
+    check_present,
+    read_config,
+    read_netcdf,
+    write_netcdf,
+)
+from crowdgp.errors import ModelFileError
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.models.gp import Hyper
 from crowdgp.provenance import netcdf_attrs
@@ -131,10 +137,7 @@ def load_posterior(path: str | Path) -> LoadedPosterior:
                  version=FORMAT_VERSION, advice="sample it again")
     check_present(path, tree.children, ("posterior", "sample_stats", "constant_data"), "groups")
     check_checksum(tree.attrs, path, lambda: content_hash(tree))
-    try:
-        config = Config.from_json(tree.attrs["config"])
-    except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    config = read_config(tree.attrs, path)
     _validate(tree, path)
     cd = tree["constant_data"]
     if "goal_x_px" in cd:

@@ -31,7 +31,6 @@ wrong-kind file gets a clear :class:`~crowdgp.errors.ModelFileError` naming it.
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -39,8 +38,16 @@ import numpy as np
 import xarray as xr
 
 from crowdgp.config import Config
-from crowdgp.errors import ConfigError, ModelFileError
-from crowdgp.fileformat import check_checksum, check_header, check_present, content_hash, read_netcdf, write_netcdf
+from crowdgp.errors import ModelFileError
+from crowdgp.fileformat import (
+    check_checksum,
+    check_header,
+    check_present,
+    content_hash,
+    read_config,
+    read_netcdf,
+    write_netcdf,
+)
 from crowdgp.inference.motion_gp.correction_fit import ResidualFit
 from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
 from crowdgp.inference.motion_gp.prior_fit import MotionFit
@@ -332,10 +339,7 @@ def load_motion_gp(path: str | Path) -> LoadedMotionGP:
     check_present(path, ds.attrs, _ATTRS, kind="attributes")
     if ds.attrs["method"] != METHOD:
         raise ModelFileError(f"{path}: method {ds.attrs['method']!r}, this reader reads {METHOD!r}")
-    try:
-        config = Config.from_json(ds.attrs["config"])
-    except (KeyError, TypeError, ConfigError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{path}: invalid config attribute ({exc})") from None
+    config = read_config(ds.attrs, path)
     opts = _options(ds, path)
     has_motion, has_correction = _flag(ds, "has_motion", path), _flag(ds, "has_correction", path)
     _validate(ds, path, opts, config, has_motion, has_correction)
