@@ -173,7 +173,7 @@ def motion_gp_forecast(predictor, scene, frame: int, horizon: int, *, key, robot
 
     from crowdgp.inference.crowd import observe_crowd
     from crowdgp.inference.motion_gp.rollout import residual_features
-    from crowdgp.inference.predict import CrowdForecast
+    from crowdgp.inference.predict import crowd_forecast
 
     crowd = observe_crowd(scene, frame, robot=robot, robot_goal=robot_goal)
     pred = predictor.predict(crowd, horizon, key)
@@ -184,21 +184,8 @@ def motion_gp_forecast(predictor, scene, frame: int, horizon: int, *, key, robot
     used_prior = ~has_pairs if infers_goals else np.ones(n, bool)
     if crowd.robot is not None:
         used_prior[crowd.robot] = False
-    frames = frame + scene.frames_per_step * np.arange(1, horizon + 1)
-    return CrowdForecast(
-        agent_ids=crowd.agent_ids,
-        frame=int(frame),
-        frames=frames,
-        samples_px=pred.samples_px,
-        samples_m=scene.to_world(pred.samples_px),
-        mean_px=pred.mean_px,
-        mean_m=scene.to_world(pred.mean_px),
-        goal_posterior=pred.goal_posterior,
-        used_prior=used_prior,
-        robot=crowd.robot,
-        robot_goal=crowd.robot_goal,
-        history_px=crowd.history_px,
-    )
+    return crowd_forecast(scene, crowd, frame, pred.samples_px, pred.mean_px, pred.goal_posterior, used_prior,
+                          method=predictor.name)
 
 
 def predict_motion_gp(args) -> int:

@@ -34,6 +34,7 @@ class CrowdForecast(NamedTuple):
         used_prior: ``(N,)`` bool, too few observations: the goal posterior is the prior.
         robot: index of the robot in ``agent_ids`` or ``None``; robot_goal: its goal or ``None``.
         history_px: ``(N, T, 2)`` the observed paths (NaN where unobserved).
+        method: the method that made it (``ours``, ``crowdgp``).
     """
 
     agent_ids: NDArray[np.int64]
@@ -48,6 +49,7 @@ class CrowdForecast(NamedTuple):
     robot: int | None
     robot_goal: int | None
     history_px: NDArray[np.float64]
+    method: str = "ours"
 
 
 def predict(
@@ -80,21 +82,31 @@ def predict(
     feats, out = predictor.rollout(crowd, horizon, key)
     n = feats.num_agents
     samples = np.asarray(out.samples)[:, :, :n]
-    mean = samples.mean(axis=0)
-    frames = frame + scene.frames_per_step * np.arange(1, horizon + 1)
+    return crowd_forecast(scene, crowd, frame, samples, samples.mean(axis=0),
+                          np.asarray(out.goal_posterior).mean(axis=0)[:n], np.asarray(out.used_prior)[:n],
+                          method=predictor.name)
+
+
+def crowd_forecast(scene: Scene, crowd, frame: int, samples_px, mean_px, goal_posterior, used_prior, *,
+                   method: str) -> CrowdForecast:
+    """The :class:`CrowdForecast` of a method's prediction for ``crowd`` observed at ``frame``:
+    ``samples_px (S, H, N, 2)``, ``mean_px (H, N, 2)``, ``goal_posterior (N, G)``,
+    ``used_prior (N,)``; metres through the scene's homography."""
+    horizon = np.asarray(mean_px).shape[0]
     return CrowdForecast(
         agent_ids=crowd.agent_ids,
         frame=int(frame),
-        frames=frames,
-        samples_px=samples,
-        samples_m=scene.to_world(samples),
-        mean_px=mean,
-        mean_m=scene.to_world(mean),
-        goal_posterior=np.asarray(out.goal_posterior).mean(axis=0)[:n],
-        used_prior=np.asarray(out.used_prior)[:n],
+        frames=frame + scene.frames_per_step * np.arange(1, horizon + 1),
+        samples_px=samples_px,
+        samples_m=scene.to_world(samples_px),
+        mean_px=mean_px,
+        mean_m=scene.to_world(mean_px),
+        goal_posterior=goal_posterior,
+        used_prior=used_prior,
         robot=crowd.robot,
         robot_goal=crowd.robot_goal,
         history_px=crowd.history_px,
+        method=method,
     )
 
 
@@ -125,6 +137,7 @@ def forecast_dataset(fc: CrowdForecast, provenance: dict) -> xr.Dataset:
         prediction_frame=fc.frame,
         robot_id=-1 if fc.robot is None else int(fc.agent_ids[fc.robot]),
         robot_goal=-1 if fc.robot_goal is None else int(fc.robot_goal),
+        method=fc.method,
         config=json.dumps(provenance["config"], sort_keys=True),
         data_sha256=provenance["data_sha256"],
         code_version=provenance["code_version"],

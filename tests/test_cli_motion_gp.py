@@ -350,6 +350,7 @@ def test_predict_crowdgp_with_model_writes_the_forecast_format(cg_model, eth_dir
     assert ds["samples_px"].dims == ("sample", "step", "agent", "xy")
     assert ds.sizes["sample"] == 8 and ds.sizes["step"] == 5 and ds.sizes["goal"] == eth_scene.num_goals
     assert ds.attrs["robot_id"] == ROBOT and ds.attrs["prediction_frame"] == FRAME
+    assert ds.attrs["method"] == "crowdgp"
     assert Config.from_json(ds.attrs["config"]).motion_gp_gp_gain == fresh.opts.gp_gain
     post = ds["goal_posterior"].values
     np.testing.assert_allclose(post.sum(axis=1), 1.0)

@@ -39,7 +39,8 @@ def test_forecast_fields_and_shapes(forecast, eth_scene):
     fc = forecast
     assert isinstance(fc, CrowdForecast)
     assert fc._fields == ("agent_ids", "frame", "frames", "samples_px", "samples_m", "mean_px", "mean_m",
-                          "goal_posterior", "used_prior", "robot", "robot_goal", "history_px")
+                          "goal_posterior", "used_prior", "robot", "robot_goal", "history_px", "method")
+    assert fc.method == "ours"
     fi = eth_scene.frame_index(FRAME)
     expected_ids = eth_scene.ped_ids[eth_scene.present[fi] & eth_scene.present[fi - 1]]
     np.testing.assert_array_equal(np.sort(fc.agent_ids), np.sort(expected_ids))
