@@ -33,14 +33,14 @@ _ROOT = __name__.split(".")[0]  # the installed package
 def package_sources(package: str = _ROOT) -> list[tuple[str, Path]]:
     """``(module name, file)`` of every module of ``package`` and its subpackages, recursively,
     wherever each subpackage's folder is (the source tree maps ``crowdgp.models`` to ``models/``,
-    so the folders are found through each imported package's ``__path__``)."""
-    import importlib
+    so the folders are found through each package's import spec)."""
+    import importlib.util
     import pkgutil
 
-    pkg = importlib.import_module(package)
-    out = [(package, Path(pkg.__file__))]
+    spec = importlib.util.find_spec(package)  # imports the parents only, never runs the module
+    out = [(package, Path(spec.origin))]
     subpackages = {f"{package}.{name}" for name in _LAYERS} if package == _ROOT else set()
-    for info in pkgutil.iter_modules(pkg.__path__, package + "."):
+    for info in pkgutil.iter_modules(spec.submodule_search_locations, package + "."):
         if info.ispkg:
             subpackages.add(info.name)
         else:

@@ -347,7 +347,8 @@ def test_no_pickle_and_no_code_from_data_files():
     """Nothing in the package unpickles or evaluates: files are netCDF, JSON, CSV and text.
 
     Dynamic imports are allowed only of crowdgp's own modules: the CLI's table of subcommands
-    (module names are literals there) and ``__import__("crowdgp....")``.
+    (module names are literals there), the method registry's discovery (the modules found in
+    ``crowdgp.inference``'s own folders) and ``__import__("crowdgp....")``.
     ``np.load`` is only allowed with ``allow_pickle=False`` spelled out.
     """
     hits = [
@@ -357,7 +358,8 @@ def test_no_pickle_and_no_code_from_data_files():
 
     def allowed(path: str, code: str) -> bool:  # imports of crowdgp's own modules by literal name
         dynamic_import = "import_module(" in code or "__import__(" in code
-        own = path == "crowdgp/cli.py" or re.search(r"""__import__\(f?["']crowdgp\.""", code)
+        own = path in ("crowdgp/cli.py", "inference/predictors.py") or re.search(
+            r"""__import__\(f?["']crowdgp\.""", code)
         return dynamic_import and bool(own) and not re.search(r"pickle|eval\(|exec\(", code)
 
     assert [h for h in hits if not allowed(h[0], h[2])] == []

@@ -166,7 +166,7 @@ def test_foreign_samples_file_is_refused(tmp_path):
     ds = _dataset(rng)
     ds.attrs["format_version"] = 99
     path = tmp_path / "samples.nc"
-    write_samples(path, ds)
+    ds.to_netcdf(path, engine="h5netcdf")  # another version's file (write_samples stamps ours)
     with pytest.raises(ModelFileError, match="format version 99"):
         read_samples(path)
     (tmp_path / "junk.nc").write_bytes(b"not netcdf")
