@@ -123,6 +123,15 @@ def cmd_fit(args) -> int:
     trained = train(scene, config)
     elapsed = time.perf_counter() - t0
     print(hyperparameter_table(trained.fit, scene.destinations_px))
+    if config.mean_function == "constant":
+        from crowdgp.inference.mean_check import check_means, mean_check_table, mean_warnings
+
+        check = check_means(trained.fit, trained.goal_data)
+        print("\nfitted constant means against the training data's (px/step; standard errors "
+              "clustered by pedestrian):")
+        print(mean_check_table(check))
+        for w in mean_warnings(check):
+            print(f"WARNING: {w}")
     print(f"fit time: {elapsed:.2f} s (including JAX compilation)")
     out = save_model(args.out or FIT_OUT["ours"], trained.fit, config, scene.data_hash, scene.destinations_px)
     print(f"model written to {out}")

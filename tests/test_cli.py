@@ -143,6 +143,11 @@ def test_fit_prints_the_table_and_writes_model_and_figures(fitted, eth_scene):
                                      "logML", "ok"]
     rows = [line.split() for line in lines[header + 2: header + 2 + 2 * eth_scene.num_goals]]
     assert [(r[0], r[1]) for r in rows] == [(str(g), a) for g in range(eth_scene.num_goals) for a in ("x", "y")]
+    # the fitted constant means against the data's, every GP a row (inference/mean_check.py)
+    check = next(i for i, line in enumerate(lines) if line.startswith("fitted constant means"))
+    assert lines[check + 1].split() == ["goal", "axis", "peds", "fitted", "data", "mean", "se", "z"]
+    check_rows = [line.split() for line in lines[check + 3: check + 3 + 2 * eth_scene.num_goals]]
+    assert [(r[0], r[1]) for r in check_rows] == [(r[0], r[1]) for r in rows]
     assert f"model written to {model}" in out
     loaded = load_model(model)
     assert loaded.data_hash == eth_scene.data_hash
