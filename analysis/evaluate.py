@@ -275,7 +275,7 @@ def evaluate_paper(
     sink: PredictionSink | None = None,
 ) -> tuple[Rows, int]:
     """Rows of the ``paper`` protocol for one method and the number of scored pairs."""
-    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
+    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps, config.goal_stop_rule)
     hmax = config.max_horizon
     acc = _Collector()
     items = paper_items(scene, scenarios, config)

@@ -47,7 +47,7 @@ class GoalAccuracy(NamedTuple):
 def goal_accuracy(fit: InteractionFit, scene: Scene, ped_ids: NDArray, config: Config,
                   max_steps: int = 10, grids: NDArray | None = None) -> GoalAccuracy:
     grids = all_grids(scene, config) if grids is None else grids
-    goals = true_goals(scene, ped_ids, config.goal_heading_steps)
+    goals = true_goals(scene, ped_ids, config.goal_heading_steps, config.goal_stop_rule)
     keep = goals >= 0
     ped_ids, goals = np.asarray(ped_ids)[keep], goals[keep]
     n, d, g = len(ped_ids), config.num_cells, scene.num_goals

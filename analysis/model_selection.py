@@ -38,7 +38,7 @@ class FoldScore(NamedTuple):
 
 def heldout_pair_log_density(fit, scene, ped_ids, config, grids) -> float:
     """Mean log N(v | GP_g conditioned on training pairs) per held-out pair, g = true goal."""
-    goals = true_goals(scene, ped_ids, config.goal_heading_steps)
+    goals = true_goals(scene, ped_ids, config.goal_heading_steps, config.goal_stop_rule)
     total, count = 0.0, 0
     for g in range(scene.num_goals):
         ids = np.asarray(ped_ids)[goals == g]

@@ -86,7 +86,7 @@ class SampleCollector:
         self.preds: list[_Pred] = []
         self.goals: list[_Goal] = []
         self._true_goal = dict(zip(scene.ped_ids.tolist(),
-                                   true_goals(scene, scene.ped_ids, config.goal_heading_steps).tolist()))
+                                   true_goals(scene, scene.ped_ids, config.goal_heading_steps, config.goal_stop_rule).tolist()))
 
     def __call__(self, item) -> None:
         pred = item.prediction

@@ -125,7 +125,7 @@ def candidate_windows(
     """Every candidate window of the test part (rules 1-4 of the module docstring)."""
     min_frames = config.scenario_min_frames if min_frames is None else min_frames
     start = scene.frame_index(train_split(scene, config.num_train).test_start_frame)
-    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
+    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps, config.goal_stop_rule)
     out = []
     for lo, hi in runs(scene, start):
         block = scene.present[lo : hi + 1]
@@ -164,7 +164,7 @@ def select_scenarios(
             f"pedestrians, two goals and {min_frames}+ frames in the test part; asked for {config.num_scenarios} "
             "(lower num_scenarios or scenario_size)",
         )
-    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps)
+    goals = true_goals(scene, scene.ped_ids, config.goal_heading_steps, config.goal_stop_rule)
     out = []
     for index, w in enumerate(sorted(taken, key=lambda w: w.lo)):
         cols = np.flatnonzero(scene.present[w.lo : w.hi + 1].any(axis=0))

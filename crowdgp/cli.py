@@ -50,7 +50,7 @@ def cmd_data_info(args) -> int:
     scene = read_scene(folder, seconds_per_step=config.seconds_per_step)
     lengths = scene.present.sum(axis=0)
     split = train_split(scene, config.num_train)
-    goals = true_goals(scene, split.train_ids, config.goal_heading_steps)
+    goals = true_goals(scene, split.train_ids, config.goal_heading_steps, config.goal_stop_rule)
     print(f"scene: {folder}")
     print(f"observations: {int(scene.present.sum())}, pedestrians: {scene.num_peds}, frames: {len(scene.frames)} "
           f"({scene.frames[0]}..{scene.frames[-1]})")
@@ -137,7 +137,7 @@ def cmd_fit(args) -> int:
     print(f"model written to {out}")
     paths = figure_paths(out, args.reports)
     fig = plot_lengthscales(trained.fit, paths["lengthscales"], scene.destinations_px)
-    goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps)
+    goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps, config.goal_stop_rule)
     tracks = plot_training_tracks(scene, trained.split.train_ids, goals, paths["training_tracks"])
     print(f"figures: {fig}, {tracks}")
     return 0

@@ -21,6 +21,9 @@ MEAN_FUNCTIONS = ("zero", "constant")
 PRIOR_MODES = ("flat", "weak")
 CONDITIONING = ("own", "own+train")
 IGP_POINT = ("map", "weighted_mean")
+#: the true goal of a pedestrian who stands still at the end of its track
+#: (:func:`crowdgp.models.features.heading_goal`)
+GOAL_STOP_RULES = ("latest_heading", "displacement", "exclude")
 #: crowdgp's GP target and rollout grid (:mod:`crowdgp.models.motion_gp.options`)
 MOTION_GP_TARGETS = ("residual", "velocity")
 MOTION_GP_GRID_MODES = ("per_sample", "mean")
@@ -43,6 +46,10 @@ class Config:
     num_train: int = 50
     #: steps of the final heading used to assign a training pedestrian's true goal
     goal_heading_steps: int = 5
+    #: ... of a pedestrian standing still over those steps: its latest heading, its whole
+    #: track's displacement, or no goal (ETH's training goal counts 20/13/5/12, 20/13/6/11,
+    #: 20/12/5/11)
+    goal_stop_rule: str = "latest_heading"
     fetch_url: str = DEFAULT_FETCH_URL
 
     # --- occupancy grid (eq. 2) ---------------------------------------------------------------
@@ -160,6 +167,7 @@ class Config:
         _positive("seconds_per_step", self.seconds_per_step)
         _positive_int("num_train", self.num_train)
         _positive_int("goal_heading_steps", self.goal_heading_steps)
+        _choice("goal_stop_rule", self.goal_stop_rule, GOAL_STOP_RULES)
         _positive_int("grid_size", self.grid_size)
         _positive("window_px", self.window_px)
         _choice("mean_function", self.mean_function, MEAN_FUNCTIONS)

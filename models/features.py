@@ -23,7 +23,7 @@ import numpy as np
 from crowdgp.models.grids import frame_grids_numpy
 from numpy.typing import NDArray
 
-from crowdgp.config import Config
+from crowdgp.config import GOAL_STOP_RULES, Config
 from crowdgp.errors import DataError
 from crowdgp.scene import Scene
 
@@ -120,7 +120,8 @@ def training_pairs(
 
 
 def heading_goal(
-    positions: NDArray[np.float64], destinations: NDArray[np.float64], heading_steps: int
+    positions: NDArray[np.float64], destinations: NDArray[np.float64], heading_steps: int,
+    stop_rule: str = "latest_heading",
 ) -> int:
     """Destination best aligned with the final heading of a track (pixels).
 
@@ -130,15 +131,24 @@ def heading_goal(
     Returns:
         index of the destination with the smallest angle between ``z_T - z_{T-k}``
         (``k = min(heading_steps, T-1)``) and ``destination - z_T``. A pedestrian who stands
-        still over those ``k`` steps has no heading there: ``k`` grows until ``z_T - z_{T-k}``
-        is not zero (the latest heading it had); a track that never moves gives ``-1`` (no goal).
-        (Before this rule, ``argmax`` of all-zero cosines picked goal 0 for 12 of ETH's 360
+        still over those ``k`` steps has no heading there; ``stop_rule`` says what counts then
+        (:data:`crowdgp.config.GOAL_STOP_RULES`): ``"latest_heading"``, ``k`` grows until
+        ``z_T - z_{T-k}`` is not zero (the latest heading it had); ``"displacement"``, the whole
+        track's ``z_T - z_1``; ``"exclude"``, no goal (``-1``). A track that never moves gives
+        ``-1``. (Without a rule, ``argmax`` of all-zero cosines picked goal 0 for 12 of ETH's 360
         pedestrians, 2 of them in training.)
     """
     if len(positions) < 2:
         raise ValueError("a heading needs at least two positions")
     k = min(heading_steps, len(positions) - 1)
     heading = positions[-1] - positions[-1 - k]
+    if not np.any(heading):
+        if stop_rule == "exclude":
+            return -1
+        if stop_rule == "displacement":
+            heading = positions[-1] - positions[0]
+        elif stop_rule != "latest_heading":
+            raise ValueError(f"stop_rule must be one of {GOAL_STOP_RULES}, got {stop_rule!r}")
     while not np.any(heading) and k < len(positions) - 1:
         k += 1
         heading = positions[-1] - positions[-1 - k]
@@ -151,8 +161,10 @@ def heading_goal(
     return int(np.argmax(cos))
 
 
-def true_goals(scene: Scene, ped_ids: NDArray[np.int64], heading_steps: int) -> NDArray[np.int64]:
-    """True goal of each pedestrian from its whole track (training and evaluation only).
+def true_goals(scene: Scene, ped_ids: NDArray[np.int64], heading_steps: int,
+               stop_rule: str = "latest_heading") -> NDArray[np.int64]:
+    """True goal of each pedestrian from its whole track (training and evaluation only;
+    :func:`heading_goal` with ``stop_rule`` for those who stand still at the end).
 
     Pedestrians with a single observation, or who never move, get -1 (no heading).
     """
@@ -160,7 +172,7 @@ def true_goals(scene: Scene, ped_ids: NDArray[np.int64], heading_steps: int) -> 
     for k, pid in enumerate(ped_ids):
         track = scene.track(int(pid))
         if len(track) >= 2:
-            out[k] = heading_goal(track.px, scene.destinations_px, heading_steps)
+            out[k] = heading_goal(track.px, scene.destinations_px, heading_steps, stop_rule)
     return out
 
 
@@ -177,7 +189,7 @@ def pairs_by_goal(scene: Scene, config: Config, train_ids: NDArray[np.int64]) ->
     Raises:
         DataError: a goal with no training pairs (the GP of that goal would be empty).
     """
-    goals = true_goals(scene, train_ids, config.goal_heading_steps)
+    goals = true_goals(scene, train_ids, config.goal_heading_steps, config.goal_stop_rule)
     grids = all_grids(scene, config)
     pairs, counts = [], []
     for g in range(scene.num_goals):

@@ -73,7 +73,7 @@ class ResidualFit(NamedTuple):
 def residual_pairs(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: MotionGPOptions,
                    config: Config, frame_stop: int | None = None) -> ResidualPairs:
     """Pairs of ``ped_ids`` with neighbours from ``universe_ids`` (module docstring)."""
-    goals = true_goals(scene, np.asarray(ped_ids), config.goal_heading_steps)
+    goals = true_goals(scene, np.asarray(ped_ids), config.goal_heading_steps, config.goal_stop_rule)
     ucols = np.asarray([scene.ped_index(int(p)) for p in universe_ids])
     stop = len(scene.frames) if frame_stop is None else scene.frame_index(frame_stop)
     ego, u, v, rows_, own, gl, pid_, fr = [], [], [], [], [], [], [], []
@@ -174,6 +174,6 @@ def fit_on(scene: Scene, ped_ids: NDArray, universe_ids: NDArray, opts: MotionGP
            config: Config, frame_stop: int | None = None) -> ResidualFit:
     """Pairs of ``ped_ids`` and the fit, in one call."""
     pairs = residual_pairs(scene, ped_ids, universe_ids, opts, config, frame_stop)
-    goals = true_goals(scene, np.asarray(ped_ids), config.goal_heading_steps)
+    goals = true_goals(scene, np.asarray(ped_ids), config.goal_heading_steps, config.goal_stop_rule)
     counts = np.bincount(goals[goals >= 0], minlength=scene.num_goals)
     return fit_residual(pairs, opts, config, counts)
