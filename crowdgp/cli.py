@@ -123,7 +123,7 @@ def cmd_fit(args) -> int:
     trained = train(scene, config)
     elapsed = time.perf_counter() - t0
     print(hyperparameter_table(trained.fit, scene.destinations_px))
-    if config.mean_function == "constant":
+    if config.mean_function != "zero":
         from crowdgp.inference.mean_check import check_means, mean_check_table, mean_warnings
 
         check = check_means(trained.fit, trained.goal_data)
@@ -197,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--out", metavar="FILE", default=None,
                      help="model file to write (netCDF; default model.nc, crowdgp_model.nc with --method "
                           "crowdgp, posterior.nc with --inference nuts)")
-    fit.add_argument("--mean-function", choices=("zero", "constant"))
+    fit.add_argument("--mean-function", choices=("zero", "constant", "fixed"),
+                     help="fixed: the constant mean of each GP held at its training data's mean")
     fit.add_argument("--prior", choices=("flat", "weak"), help="flat = type-II ML (the paper); weak = MAP")
     fit.add_argument("--reports", metavar="DIR", default=None,
                      help="folder for the figures of --method ours (default: beside --out, named after it: "

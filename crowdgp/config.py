@@ -17,7 +17,7 @@ from typing import Any
 
 from crowdgp.errors import ConfigError
 
-MEAN_FUNCTIONS = ("zero", "constant")
+MEAN_FUNCTIONS = ("zero", "constant", "fixed")
 PRIOR_MODES = ("flat", "weak")
 CONDITIONING = ("own", "own+train")
 IGP_POINT = ("map", "weighted_mean")
@@ -59,7 +59,8 @@ class Config:
     window_px: float = 80.0
 
     # --- interaction model (eqs. 3-4) ---------------------------------------------------------
-    #: GP mean function per goal and axis: "zero" (paper-literal) or "constant"
+    #: GP mean function per goal and axis: "zero" (paper-literal), "constant" (fitted) or
+    #: "fixed" (held at the goal's count-weighted mean training velocity)
     mean_function: str = "constant"
     #: "flat": type-II maximum likelihood (the paper); "weak": MAP under weakly informative priors
     prior: str = "flat"

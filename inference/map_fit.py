@@ -37,7 +37,7 @@ from numpyro.infer.util import log_density
 
 from crowdgp.config import Config
 from crowdgp.models.features import GoalData
-from crowdgp.models.gp import Collapsed, Hyper, collapse
+from crowdgp.models.gp import Collapsed, Hyper, collapse, data_mean
 from crowdgp.models.interaction import interaction_model
 from crowdgp.numerics import require_x64
 
@@ -109,6 +109,16 @@ def _neg_log_joint(u, data_one: Collapsed, mean_function: str, prior: str, jitte
 _value_and_grad = jax.jit(
     jax.value_and_grad(_neg_log_joint), static_argnames=("mean_function", "prior", "jitter")
 )
+
+
+def _fitted_mean(optimised, data: Collapsed, mean_function: str):
+    """The ``(G, 2)`` means of a fit: optimised (``"constant"``), the data's count-weighted mean
+    (``"fixed"``, untouched by the optimiser) or zero."""
+    if mean_function == "constant":
+        return jnp.asarray(optimised)
+    if mean_function == "fixed":
+        return data_mean(data)
+    return jnp.zeros(np.shape(optimised))
 
 
 def log_marginal(hyper: Hyper, data: Collapsed, jitter: float) -> NDArray[np.float64]:
@@ -274,7 +284,7 @@ def fit_map(goal_data: GoalData, config: Config, *, threads: int | None = None) 
         sigma_f=jnp.exp(us[..., 0]),
         lengthscale=jnp.exp(us[..., 1 : 1 + num_cells]),
         sigma_n=jnp.exp(us[..., 1 + num_cells]),
-        mean=jnp.asarray(us[..., 2 + num_cells]) if config.mean_function == "constant" else jnp.zeros((num_goals, 2)),
+        mean=_fitted_mean(us[..., 2 + num_cells], data, config.mean_function),
     )
     return InteractionFit(
         hyper=hyper,

@@ -59,6 +59,13 @@ class Hyper(NamedTuple):
     mean: Array
 
 
+def data_mean(data: "Collapsed") -> Array:
+    """The count-weighted mean target of collapsed data, batch shape of ``data.mean[..., 0]``:
+    ``sum_k n_k ybar_k / sum_k n_k`` over the real inputs (the mean of the raw pairs)."""
+    w = jnp.where(data.mask, data.counts, 0.0)
+    return jnp.sum(w * data.mean, axis=-1) / jnp.sum(w, axis=-1)
+
+
 class Collapsed(NamedTuple):
     """Training data of one GP with repeated inputs collapsed (padded to a fixed size).
 

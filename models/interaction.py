@@ -30,7 +30,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro.distributions import constraints
 
-from crowdgp.models.gp import Collapsed, Hyper, masked_cov, collapsed_noise, log_marginal_collapsed
+from crowdgp.models.gp import Collapsed, Hyper, collapsed_noise, data_mean, log_marginal_collapsed, masked_cov
 
 PRIOR_LOC = {"sigma_f": 5.0, "sigma_n": 2.0, "lengthscale": 2.0}
 PRIOR_SCALE = {"sigma_f": 1.0, "sigma_n": 1.0, "lengthscale": 1.5}
@@ -95,19 +95,25 @@ def interaction_model(data: Collapsed, *, mean_function: str = "constant", prior
     Args:
         data: collapsed training pairs with leading ``(G, 2)`` batch: inputs ``(G, 2, U, M^2)``,
             mean/counts/within_ss/mask ``(G, 2, U)``.
-        mean_function: ``"zero"`` (paper-literal) or ``"constant"`` (one mean per goal and axis).
+        mean_function: ``"zero"`` (paper-literal), ``"constant"`` (one mean per goal and axis, a
+            parameter) or ``"fixed"`` (the same mean fixed at the count-weighted mean of the
+            goal's training velocities, :func:`crowdgp.models.gp.data_mean`; not a parameter).
         prior: ``"weak"`` (documented above) or ``"flat"`` (type-II ML; optimisation only).
         jitter: added to each observation's noise variance, px^2/step^2.
     """
     num_goals, num_axes, _, num_cells = jnp.shape(data.inputs)
-    hyper = sample_hyper(num_goals, num_cells, mean_function=mean_function, prior=prior, num_axes=num_axes)
+    fixed = data_mean(data) if mean_function == "fixed" else None
+    hyper = sample_hyper(num_goals, num_cells, mean_function=mean_function, prior=prior, num_axes=num_axes,
+                         fixed_mean=fixed)
     with numpyro.plate("goal", num_goals, dim=-2), numpyro.plate("axis", num_axes, dim=-1):
         numpyro.sample("velocity", CollapsedGPMarginal(hyper, data, jitter), obs=data.mean)
 
 
 def sample_hyper(num_goals: int, num_cells: int, *, mean_function: str = "constant", prior: str = "weak",
-                 num_axes: int = 2) -> Hyper:
-    """The hyperparameter sites of the model (batch ``(G, 2)``), shared with the predictive model."""
+                 num_axes: int = 2, fixed_mean=None) -> Hyper:
+    """The hyperparameter sites of the model (batch ``(G, 2)``), shared with the predictive model.
+    ``fixed_mean`` (batch ``(G, 2)``): the means of ``mean_function="fixed"``, recorded as the
+    deterministic site ``mean``."""
     with numpyro.plate("goal", num_goals, dim=-2), numpyro.plate("axis", num_axes, dim=-1):
         sigma_f = numpyro.sample("sigma_f", _positive_prior("sigma_f", prior))
         sigma_n = numpyro.sample("sigma_n", _positive_prior("sigma_n", prior))
@@ -127,6 +133,10 @@ def sample_hyper(num_goals: int, num_cells: int, *, mean_function: str = "consta
             mean = numpyro.sample("mean", mean_prior)
         elif mean_function == "zero":
             mean = jnp.zeros(jnp.shape(sigma_f))
+        elif mean_function == "fixed":
+            if fixed_mean is None:
+                raise ValueError("mean_function 'fixed' needs the fixed means (fixed_mean)")
+            mean = numpyro.deterministic("mean", jnp.broadcast_to(fixed_mean, jnp.shape(sigma_f)))
         else:
-            raise ValueError(f"mean_function must be 'zero' or 'constant', got {mean_function!r}")
+            raise ValueError(f"mean_function must be 'zero', 'constant' or 'fixed', got {mean_function!r}")
     return Hyper(sigma_f, lengthscale, sigma_n, mean)
