@@ -328,9 +328,24 @@ _LATER: list[tuple[str, str, str]] = [
     ("predict", "crowdgp.commands.cmd_predict", "goal posteriors and joint trajectory samples at one frame"),
     ("ablation", "crowdgp.commands.cmd_ablation",
      "crowdgp's model choices on time folds of the training pedestrians (or --final: the one test run)"),
+    ("sensitivity", "crowdgp.commands.cmd_sensitivity",
+     "the paper's model under the choices the paper leaves open, on time folds of the training part"),
 ]
+def _sensitivity_args(p):
+    from crowdgp.analysis.sensitivity import VARIANTS
+
+    _add_common(p)
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "sensitivity"), help="output folder")
+    p.add_argument("--folds", type=int, default=3, help="time folds of the training part (default 3)")
+    p.add_argument("--stride", type=int, default=None,
+                   help="rollouts every STRIDE frames of a fold (default 5; with --quick 40)")
+    p.add_argument("--variants", nargs="+", metavar="NAME", choices=list(VARIANTS),
+                   help="variants to run (default: all; with --quick the default and the fixed mean)")
+    p.add_argument("--no-progress", action="store_true")
+
+
 _LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args,
-                     "ablation": _ablation_args}
+                     "ablation": _ablation_args, "sensitivity": _sensitivity_args}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -219,6 +219,22 @@ def predict_motion_gp(args) -> int:
 # --- ablation ------------------------------------------------------------------------------------
 
 
+def cmd_sensitivity(args) -> int:
+    """``crowdgp sensitivity``: the paper's model under its open choices, on training folds."""
+    from crowdgp.analysis import sensitivity as sens
+
+    config = _load_config(args)
+    scene = _scene(args, config)
+    quick_variants = list(sens.VARIANTS)[:2]
+    variants = args.variants or (quick_variants if args.quick else None)
+    stride = args.stride if args.stride is not None else (40 if args.quick else 5)
+    run = sens.sensitivity(scene, config, args.out, variants=variants, k=args.folds, stride=stride,
+                           progress=not args.no_progress)
+    print(f"{len(run['variants'])} variants on {len(run['folds'])} folds in {run['total_seconds']:.0f} s: "
+          f"{Path(args.out) / 'sensitivity.md'}")
+    return 0
+
+
 def cmd_ablation(args) -> int:
     """``crowdgp ablation``: the fold ablation, the one test run (``--final``) or paired
     differences of a reproduce folder (``--paired-from``)."""
