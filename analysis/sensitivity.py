@@ -41,7 +41,7 @@ from crowdgp.analysis.table import error_rows, per_prediction
 from crowdgp.atomic import write_text
 from crowdgp.config import Config
 from crowdgp.errors import CrowdGPError
-from crowdgp.inference.ours_predictor import OursPredictor
+from crowdgp.inference.ours_predictor import FROZEN_METHOD, PAPER_METHOD, OursPredictor
 from crowdgp.inference.training import fit_pedestrians
 from crowdgp.models.features import all_grids, train_split
 from crowdgp.provenance import stamp
@@ -60,7 +60,9 @@ VARIANTS: dict[str, dict] = {
     "lengthscales >= 0.3 (lower bound raised from 0.01)": {"lengthscale_bounds": (0.3, 1e3)},
 }
 #: the two rollouts of each fit: the paper's (mean grids) and the coupling ablation
-ROLLOUTS = {"ours": "mean", "ours_frozen": "frozen"}
+ROLLOUTS = {PAPER_METHOD: "mean", FROZEN_METHOD: "frozen"}
+#: the coupling penalty's row label
+PENALTY = f"{FROZEN_METHOD} - {PAPER_METHOD}"
 
 
 class Fold(NamedTuple):
@@ -165,9 +167,9 @@ def variant_rows(result: VariantResult, config: Config) -> list[dict]:
             "value": float(r.value), "ci_low": float(r.ci_low), "ci_high": float(r.ci_high)}
            for r in error_rows(pp, config) if r.units == "px"]
     for (protocol, metric, h, units), (d, lo, hi) in sorted(
-            paired_differences(pp, "ours_frozen", "ours", config).items()):
+            paired_differences(pp, FROZEN_METHOD, PAPER_METHOD, config).items()):
         if units == "px":
-            out.append({"variant": result.name, "quantity": "ours_frozen - ours", "metric": metric,
+            out.append({"variant": result.name, "quantity": PENALTY, "metric": metric,
                         "horizon": int(h), "value": float(d), "ci_low": float(lo), "ci_high": float(hi)})
     for k, acc in enumerate(result.goal_accuracy):
         out.append({"variant": result.name, "quantity": "goal accuracy", "metric": f"after {k + 1} steps",
@@ -216,8 +218,8 @@ def markdown(rows: list[dict], results: Sequence[VariantResult], config: Config,
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for res in results:
         v = res.name
-        cells = [v] + [cell((v, "ours", "ade", h)) for h in hs]
-        cells += [cell((v, "ours", "fde", hmax)), cell((v, "ours_frozen - ours", "ade", hmax)),
+        cells = [v] + [cell((v, PAPER_METHOD, "ade", h)) for h in hs]
+        cells += [cell((v, PAPER_METHOD, "fde", hmax)), cell((v, PENALTY, "ade", hmax)),
                   cell((v, "goal accuracy", "after 5 steps", 0), 3),
                   cell((v, "held-out log density", "nats per pair", 0), 3)]
         lines.append("| " + " | ".join(cells) + " |")

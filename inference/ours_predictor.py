@@ -23,6 +23,9 @@ from crowdgp.numerics import require_x64
 from crowdgp.scene import Scene
 
 
+#: the table names of the paper's model and of its frozen-grid ablation (the same fit)
+PAPER_METHOD, FROZEN_METHOD = "ours", "ours_frozen"
+
 class OursPredictor:
     """Vemula et al. (2017) with MAP hyperparameters (or any ``(K, G, 2)`` hyperparameter draws).
 
@@ -38,7 +41,7 @@ class OursPredictor:
     horizon_independent = True  # the first H steps of a rollout do not depend on the horizon
 
     def __init__(self, fit: InteractionFit, config: Config, *, grid_mode: str = "mean",
-                 name: str = "ours", hyper_draws=None):
+                 name: str = PAPER_METHOD, hyper_draws=None):
         require_x64()
         self.fit = fit
         self.config = config
@@ -78,19 +81,19 @@ def _fit_for(scene: Scene, config: Config, fit: InteractionFit | None) -> Intera
 TABLE_I_OURS = {"ade": (4.42, 6.14, 12.09, 21.52, 34.63), "fde": (4.42, 7.78, 19.77, 36.25, 54.2)}
 
 
-@register("ours", reads="fit", sampled=True, cost=3, published=TABLE_I_OURS, paper_model=True)
+@register(PAPER_METHOD, reads="fit", sampled=True, cost=3, published=TABLE_I_OURS, paper_model=True)
 def build_ours(scene: Scene, split: Split, config: Config, *, fit: InteractionFit | None = None) -> OursPredictor:
     """The paper's method; fits the model on ``split`` (the config's first pedestrians) if not given."""
-    return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="mean", name="ours")
+    return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="mean", name=PAPER_METHOD)
 
 
-@register("ours_frozen", reads="fit", cost=2)
+@register(FROZEN_METHOD, reads="fit", cost=2)
 def build_ours_frozen(scene: Scene, split: Split, config: Config, *, fit: InteractionFit | None = None) -> OursPredictor:
     """Ablation: every agent's grid frozen at O_t (no interaction during the rollout)."""
-    return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="frozen", name="ours_frozen")
+    return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="frozen", name=FROZEN_METHOD)
 
 
-@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of="ours")
+@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of=PAPER_METHOD)
 def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior=None,
                     fit: InteractionFit | None = None, num_draws: int | None = None):
     """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).

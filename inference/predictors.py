@@ -16,6 +16,7 @@ harness (``crowdgp.analysis``) never tests a method's name, it reads the entry.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import pkgutil
 from collections.abc import Callable, Iterable, Sequence
@@ -133,14 +134,19 @@ def register(name: str, **info) -> Callable[[Factory], Factory]:
 
 
 def load_methods() -> dict[str, Method]:
-    """Import every method module of ``crowdgp.inference`` (module docstring) and return the
-    registry."""
+    """Import every method module of ``crowdgp.inference`` (module docstring), once per process,
+    and return the registry."""
+    _discover()
+    return REGISTRY
+
+
+@functools.cache
+def _discover() -> None:
     import crowdgp.inference as package
 
     for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
         if info.name.rsplit(".", 1)[-1].endswith(("predictor", "predictors")):
             importlib.import_module(info.name)
-    return REGISTRY
 
 
 def method(name: str) -> Method:
