@@ -101,14 +101,6 @@ def training_folds(scene: Scene, config: Config, k: int) -> list[Fold]:
     return folds
 
 
-def fold_frames(scene: Scene, fold: Fold, max_horizon: int, stride: int) -> NDArray[np.int64]:
-    """Every ``stride``-th frame index of the fold whose whole future lies inside it and where
-    someone can be predicted (:func:`crowdgp.analysis.evaluate.predictable_frames`)."""
-    from crowdgp.analysis.evaluate import predictable_frames
-
-    return predictable_frames(scene, range(max(fold.lo, 1), fold.hi - max_horizon + 1, stride))
-
-
 def _scored(rows, held: NDArray) -> dict:
     keep = np.isin(rows["agent_id"], held)
     return {k: v[keep] for k, v in rows.items()}
@@ -137,7 +129,7 @@ class VariantResult(NamedTuple):
 def run_variant(scene: Scene, config: Config, name: str, overrides: dict, folds: Sequence[Fold],
                 stride: int) -> VariantResult:
     """Fit and score one variant on every fold (module docstring)."""
-    from crowdgp.analysis.benchmark_training import evaluate_frames
+    from crowdgp.analysis.benchmark_training import evaluate_frames, fold_frames
 
     t0 = time.perf_counter()
     cfg = config.replace(**overrides)
