@@ -81,6 +81,44 @@ def plot_lengthscales(fit: InteractionFit, path: str | Path, destinations_px: np
     return path
 
 
+def plot_mean_profile(profile, path: str | Path) -> Path:
+    """The profile log marginal likelihood along each GP's mean
+    (:class:`~crowdgp.inference.mean_check.MeanProfile`), relative to its maximum over the grid;
+    the fitted mean (solid) and the data mean +- 2 clustered standard errors (dashed, band)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    c = profile.check
+    g_n = profile.values.shape[0]
+    fig, axes = plt.subplots(2, g_n, figsize=(2.6 * g_n + 1, 5.0), squeeze=False, constrained_layout=True)
+    for g in range(g_n):
+        for a, name in enumerate(AXES):
+            ax = axes[a, g]
+            v, l = profile.values[g, a], profile.log_marginal[g, a]
+            keep = np.isfinite(v)
+            ax.plot(v[keep], l[keep] - np.max(l[keep]), "o-", ms=3, color="k")
+            ax.axvline(c.fitted[g, a], color="C3", lw=1.2, label="fitted")
+            ax.axvline(c.data_mean[g, a], color="C0", ls="--", lw=1.2, label="data mean")
+            if np.isfinite(c.se[g, a]):
+                ax.axvspan(c.data_mean[g, a] - 2 * c.se[g, a], c.data_mean[g, a] + 2 * c.se[g, a],
+                           color="C0", alpha=0.15)
+            ax.set_title(f"goal {g}, v_{name}", fontsize=9)
+            ax.tick_params(labelsize=7)
+            if a == 1:
+                ax.set_xlabel("mean (px/step)", fontsize=8)
+            if g == 0:
+                ax.set_ylabel("profile log ML - max (nats)", fontsize=8)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Profile log marginal likelihood along the constant mean (other hyperparameters re-maximised)")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
 def plot_training_tracks(scene, train_ids, goals, path: str | Path) -> Path:
     """The training tracks over the reference image, coloured by their true goal."""
     import matplotlib

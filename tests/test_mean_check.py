@@ -90,3 +90,60 @@ def test_a_mean_pushed_away_from_its_data_is_flagged(identified):
     assert "goal 0 axis y" in warning and "4.0 clustered standard errors" in warning
     assert "FLAG" in mean_check_table(flagged)
     assert check_means(moved, gd, threshold=5).flagged.sum() == 0
+
+
+@pytest.fixture(scope="module")
+def well_fitted():
+    """A GP whose every hyperparameter is identified: 20 distinct grids, each seen ~9 times (the
+    noise is the within-grid spread), velocities a smooth function of the grid plus noise."""
+    rng = np.random.default_rng(3)
+    distinct = rng.poisson(0.7, size=(20, 16)).astype(np.float64)
+    ids = np.repeat(np.arange(12), 15)
+    grids = distinct[rng.integers(0, 20, len(ids))]
+    signal = np.stack([np.sin(grids[:, :4].sum(1)), np.cos(grids[:, 4:8].sum(1))], axis=1)
+    vel = np.asarray([3.0, -8.0]) + signal + rng.normal(scale=0.3, size=(len(ids), 2))
+    gd = GoalData((Pairs(grids, vel, ids, np.arange(len(ids))),), np.asarray([12]))
+    return gd, fit_map(gd, Config(), threads=1)
+
+
+@pytest.fixture(scope="module")
+def profile(well_fitted):
+    from crowdgp.inference.mean_check import profile_means
+
+    gd, fit = well_fitted
+    return profile_means(fit, gd, Config(), num=7)
+
+
+def test_the_profile_at_the_fitted_mean_is_at_least_the_fit(well_fitted, profile):
+    """Each point re-maximises from the fit's own kernel, so it never falls below the fit (it can
+    rise above it: with 16 lengthscales the surface has several optima)."""
+    _, fit = well_fitted
+    for a in range(2):
+        v, l = profile.values[0, a], profile.log_marginal[0, a]
+        at = l[np.flatnonzero(v == profile.check.fitted[0, a])[0]]
+        assert at >= float(fit.log_marginal[0, a]) - 1e-6
+        assert profile.check.data_mean[0, a] in v and np.all(np.diff(v[np.isfinite(v)]) > 0)
+        assert np.all(np.isfinite(l[np.isfinite(v)]))
+
+
+def test_each_profile_point_beats_the_fitted_kernel_at_that_mean(well_fitted, profile):
+    """Against scikit-learn on the raw (uncollapsed) pairs: the log marginal likelihood of the
+    velocities with the mean held at m and the fit's own kernel hyperparameters is a lower bound
+    of the profile at m (which re-maximises them), and at the fitted mean it is the fit's."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    gd, fit = well_fitted
+    x = gd.pairs[0].grids
+    for a in range(2):
+        h = fit.hyper
+        kernel = (ConstantKernel(float(h.sigma_f[0, a]) ** 2) * RBF(np.asarray(h.lengthscale[0, a]))
+                  + WhiteKernel(float(h.sigma_n[0, a]) ** 2))
+        for m, best in zip(profile.values[0, a], profile.log_marginal[0, a]):
+            if not np.isfinite(m):
+                continue
+            gp = GaussianProcessRegressor(kernel, optimizer=None, normalize_y=False)
+            gp.fit(x, gd.pairs[0].velocities[:, a] - m)
+            assert gp.log_marginal_likelihood_value_ <= best + 1e-6
+            if m == profile.check.fitted[0, a]:
+                assert gp.log_marginal_likelihood_value_ == pytest.approx(float(fit.log_marginal[0, a]), abs=1e-6)
