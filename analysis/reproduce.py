@@ -94,7 +94,8 @@ def example_figures(scene, config, fit, scenarios, out_dir: Path) -> list[str]:
 
 
 def _fit_stage(scene, config, out: Path, cache, stages):
-    """MAP fit -> ``model.nc``, ``hyperparameters.txt``, ``lengthscales.png`` (reused if cached)."""
+    """``ours``'s MAP fit (``ours_config``) -> ``model.nc``, ``hyperparameters.txt``,
+    ``lengthscales.png`` (reused if cached)."""
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales
     from crowdgp.inference.training import train
     from crowdgp.inference.model_file import load_model, save_model
@@ -103,8 +104,10 @@ def _fit_stage(scene, config, out: Path, cache, stages):
     if cache.lookup("fit", key) is not None:
         stages.note("fit", "reused (inputs unchanged)")
         return load_model(out / "model.nc").fit
-    fit = stages.run("fit", train, scene, config).fit
-    save_model(out / "model.nc", fit, config, scene.data_hash, scene.destinations_px)
+    from crowdgp.inference.ours_predictor import ours_config
+
+    fit = stages.run("fit", train, scene, ours_config(config)).fit
+    save_model(out / "model.nc", fit, ours_config(config), scene.data_hash, scene.destinations_px)
     write_text(out / "hyperparameters.txt", hyperparameter_table(fit, scene.destinations_px) + "\n")
     plot_lengthscales(fit, out / "lengthscales.png", scene.destinations_px)
     cache.store("fit", key, [out / "model.nc", out / "hyperparameters.txt", out / "lengthscales.png"])
@@ -135,7 +138,7 @@ def _posterior_file(stages, cache, stage: str, label: str, what: str, target: Pa
     cache.store(stage, key, [target], sample())
 
 
-def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progress: bool, jobs: int = 1) -> tuple:
+def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bool, jobs: int = 1) -> tuple:
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
     from crowdgp.analysis.diagnostics import diagnostics_report
@@ -143,6 +146,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.nuts_fit import run_nuts_fit
     from crowdgp.inference.posterior_file import load_posterior, save_posterior
+    from crowdgp.inference.training import train
 
     target = out / "posterior.nc"
 
@@ -156,10 +160,11 @@ def _nuts_stage(scene, config, out: Path, cache, stages, fit, posterior, progres
     loaded = load_posterior(target)
     report = stages.run("diagnostics", diagnostics_report, loaded.tree, out / "diagnostics")
     run_prior_check(scene, config, out / "diagnostics" / "prior_check.png")
-    rows = map_vs_posterior(fit, loaded.tree)
+    # the MAP of the posterior's own data and goal rule: ``ours_untuned``'s fit
+    rows = map_vs_posterior(stages.run("fit (ours_untuned)", train, scene, config).fit, loaded.tree)
     write_text(out / "hyperparameters_map_vs_nuts.csv", map_vs_posterior_csv(rows))
-    write_text(out / "hyperparameters_map_vs_nuts.md", "# Hyperparameters: MAP vs NUTS posterior\n\n"
-               + map_vs_posterior_markdown(rows) + "\n")
+    write_text(out / "hyperparameters_map_vs_nuts.md", "# Hyperparameters: MAP (`ours_untuned`) vs NUTS "
+               "posterior\n\n" + map_vs_posterior_markdown(rows) + "\n")
     info = {"posterior_sha256": sha256_file(target), "sampler": dict(loaded.tree.attrs.items()),
             "diagnostic_warnings": report.warnings, "config_of_posterior": loaded.config.to_dict()}
     info["sampler"] = {k: (v if isinstance(v, (int, float, str)) else str(v)) for k, v in info["sampler"].items()
@@ -275,15 +280,16 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     def prepare() -> dict:
         """The MAP fit (``model.nc``) and the goal-inference report; with a worker pool this runs
         while the methods that do not read the fit are evaluated (:func:`run_methods`)."""
+        from crowdgp.inference.ours_predictor import ours_config
+
         fitted["fit"] = _fit_stage(scene, config, out, cache, stages)
-        fitted["goal_acc"] = stages.run("goal inference", goal_inference_report, scene, config, fitted["fit"], out)
+        fitted["goal_acc"] = stages.run("goal inference", goal_inference_report, scene, ours_config(config),
+                                        fitted["fit"], out)
         return {"fit": fitted["fit"]}
 
     tree, nuts_info = (None, None)
-    if reading("posterior", methods):  # its stage reads the fit, and the methods' jobs its hash
-        prepare()
-        prepare = None
-        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, fitted["fit"], posterior, progress, jobs)
+    if reading("posterior", methods):  # the methods' jobs read its hash
+        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, posterior, progress, jobs)
     motion_info = None
     if reading("motion_posterior", methods):
         motion_info = _motion_nuts_stage(scene, config, out, cache, stages, motion_posterior, progress)

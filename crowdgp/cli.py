@@ -70,7 +70,8 @@ FIT_OUT = {"ours": "model.nc", "crowdgp": "crowdgp_model.nc"}
 
 def figure_paths(out: str | Path, reports: str | Path | None) -> dict[str, Path]:
     """Where ``crowdgp fit`` writes its figures: beside the ``--out`` file, named after it
-    (``<stem>_lengthscales.png``, ``<stem>_training_tracks.png``, the folder
+    (``<stem>_lengthscales.png``, ``<stem>_training_tracks.png``, ``<stem>_mean_profile.{png,csv}``,
+    ``<stem>_fit_report.txt`` (the tables printed, the mean check and its profile), the folder
     ``<stem>_diagnostics/`` of ``--inference nuts`` with its ``prior_check.png``), or, with
     ``--reports DIR``, ``DIR/lengthscales.png``, ``DIR/training_tracks.png``, ``DIR/diagnostics/``."""
     out = Path(out)
@@ -81,11 +82,14 @@ def figure_paths(out: str | Path, reports: str | Path | None) -> dict[str, Path]
     diagnostics = folder / f"{prefix}diagnostics"
     return {"lengthscales": folder / f"{prefix}lengthscales.png",
             "training_tracks": folder / f"{prefix}training_tracks.png",
+            "mean_profile": folder / f"{prefix}mean_profile.png",
+            "report": folder / f"{prefix}fit_report.txt",
             "diagnostics": diagnostics, "prior_check": diagnostics / "prior_check.png"}
 
 
 def cmd_fit(args) -> int:
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales, plot_training_tracks
+    from crowdgp.atomic import write_text
     from crowdgp.inference.training import train
     from crowdgp.inference.model_file import save_model
     from crowdgp.models.features import true_goals
@@ -117,21 +121,29 @@ def cmd_fit(args) -> int:
         return fit_motion_gp(args.out or FIT_OUT["crowdgp"], scene, config)
     if args.inference == "nuts":
         return _fit_nuts(args, scene, config)
-    print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior) on the first "
+    from crowdgp.inference.ours_predictor import ours_config
+
+    config = ours_config(config)  # the fit of `ours` (its lengthscale bounds and goal rule)
+    print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
+          f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule}) on the first "
           f"{config.num_train} pedestrians of {scene.source} ...", flush=True)
     t0 = time.perf_counter()
     trained = train(scene, config)
     elapsed = time.perf_counter() - t0
-    print(hyperparameter_table(trained.fit, scene.destinations_px))
+    report = [f"{2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
+              f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule}), the first "
+              f"{config.num_train} pedestrians of {scene.source.name} (data sha256 {scene.data_hash[:12]})", "",
+              hyperparameter_table(trained.fit, scene.destinations_px)]
+    print(report[-1])
     if config.mean_function != "zero":
         from crowdgp.inference.mean_check import check_means, mean_check_table, mean_warnings
 
         check = check_means(trained.fit, trained.goal_data)
-        print("\nfitted constant means against the training data's (px/step; standard errors "
-              "clustered by pedestrian):")
-        print(mean_check_table(check))
-        for w in mean_warnings(check):
-            print(f"WARNING: {w}")
+        lines = ["", "fitted constant means against the training data's (px/step; standard errors "
+                 "clustered by pedestrian):", mean_check_table(check)]
+        lines += [f"WARNING: {w}" for w in mean_warnings(check)]
+        print("\n".join(lines))
+        report += lines
     print(f"fit time: {elapsed:.2f} s (including JAX compilation)")
     out = save_model(args.out or FIT_OUT["ours"], trained.fit, config, scene.data_hash, scene.destinations_px)
     print(f"model written to {out}")
@@ -140,6 +152,21 @@ def cmd_fit(args) -> int:
     goals = true_goals(scene, trained.split.train_ids, config.goal_heading_steps, config.goal_stop_rule)
     tracks = plot_training_tracks(scene, trained.split.train_ids, goals, paths["training_tracks"])
     print(f"figures: {fig}, {tracks}")
+    if config.mean_function == "constant" and not args.no_profile:
+        from crowdgp.analysis.hyperparams import plot_mean_profile
+        from crowdgp.inference.mean_check import profile_csv, profile_means, profile_summary
+
+        t0 = time.perf_counter()
+        profile = profile_means(trained.fit, trained.goal_data, config)
+        lines = ["", "profile log marginal likelihood along each mean (other hyperparameters re-maximised):"]
+        lines += [f"  {line}" for line in profile_summary(profile)]
+        print("\n".join(lines) + f"\n({time.perf_counter() - t0:.1f} s)")
+        report += lines
+        png = plot_mean_profile(profile, paths["mean_profile"])
+        write_text(png.with_suffix(".csv"), profile_csv(profile))
+        print(f"mean profile: {png}, {png.with_suffix('.csv')}")
+    write_text(paths["report"], "\n".join(report) + "\n")
+    print(f"fit report: {paths['report']}")
     return 0
 
 
@@ -200,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--mean-function", choices=("zero", "constant", "fixed"),
                      help="fixed: the constant mean of each GP held at its training data's mean")
     fit.add_argument("--prior", choices=("flat", "weak"), help="flat = type-II ML (the paper); weak = MAP")
+    fit.add_argument("--no-profile", action="store_true",
+                     help="skip the profile log marginal likelihood along each constant mean "
+                          "(<stem>_mean_profile.{png,csv}; about a minute on ETH)")
     fit.add_argument("--reports", metavar="DIR", default=None,
                      help="folder for the figures of --method ours (default: beside --out, named after it: "
                           "<stem>_lengthscales.png, <stem>_training_tracks.png, and with --inference nuts "
@@ -341,6 +371,10 @@ def _sensitivity_args(p):
                    help="rollouts every STRIDE frames of a fold (default 5; with --quick 40)")
     p.add_argument("--variants", nargs="+", metavar="NAME", choices=list(VARIANTS),
                    help="variants to run (default: all; with --quick the default and the fixed mean)")
+    p.add_argument("--test", action="store_true",
+                   help="score the variants once on the test part (test.{csv,md}); nothing is chosen from it")
+    p.add_argument("--protocols", nargs="+", choices=["paper", "full"], default=["paper", "full"],
+                   help="protocols of --test (default both)")
     p.add_argument("--no-progress", action="store_true")
 
 

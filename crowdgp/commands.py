@@ -28,9 +28,11 @@ def fitted_model(args, scene, config):
         if loaded.fit.num_goals != scene.num_goals:
             raise ModelFileError(f"{args.model}: {loaded.fit.num_goals} goals, the scene has {scene.num_goals}")
         return loaded.fit, loaded.config
+    from crowdgp.inference.ours_predictor import ours_config
+
     print("no --model given: fitting the interaction model first ...", flush=True)
     t0 = time.perf_counter()
-    fit = train(scene, config).fit
+    fit = train(scene, ours_config(config)).fit
     print(f"fitted in {time.perf_counter() - t0:.1f} s", flush=True)
     return fit, config
 
@@ -220,13 +222,20 @@ def predict_motion_gp(args) -> int:
 
 
 def cmd_sensitivity(args) -> int:
-    """``crowdgp sensitivity``: the paper's model under its open choices, on training folds."""
+    """``crowdgp sensitivity``: the paper's model under its open choices, on training folds
+    (or, with ``--test``, once on the test part)."""
     from crowdgp.analysis import sensitivity as sens
 
     config = _load_config(args)
     scene = _scene(args, config)
     quick_variants = list(sens.VARIANTS)[:2]
     variants = args.variants or (quick_variants if args.quick else None)
+    if args.test:
+        run = sens.test_part(scene, config, args.out, variants=variants, protocols=args.protocols,
+                             progress=not args.no_progress)
+        print(f"{len(run['variants'])} variants on the test part in {run['total_seconds']:.0f} s: "
+              f"{Path(args.out) / 'test.md'}")
+        return 0
     stride = args.stride if args.stride is not None else (40 if args.quick else 5)
     run = sens.sensitivity(scene, config, args.out, variants=variants, k=args.folds, stride=stride,
                            progress=not args.no_progress)

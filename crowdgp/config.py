@@ -73,6 +73,13 @@ class Config:
     #: L-BFGS restarts from jittered initial points (best optimum kept)
     map_restarts: int = 2
     map_seed: int = 0
+    #: the paper's model as ``ours`` (the fit ``crowdgp fit`` and ``reproduce`` write, model.nc):
+    #: these replace ``lengthscale_bounds`` and ``goal_stop_rule`` in its MAP fit. Chosen on the
+    #: training folds (``crowdgp sensitivity``: the lowest fold ADE over H = 1..20, 8.09 px
+    #: against 9.53 for the bounds and rule above, which ``ours_untuned``, the full-Bayes fit
+    #: and every other method keep)
+    ours_lengthscale_bounds: tuple[float, float] = (0.3, 1e3)
+    ours_goal_stop_rule: str = "displacement"
 
     # --- prediction (eqs. 5-8, Algorithm 1) ---------------------------------------------------
     num_samples: int = 100
@@ -176,7 +183,8 @@ class Config:
         _choice("conditioning", self.conditioning, CONDITIONING)
         _choice("igp_point", self.igp_point, IGP_POINT)
         _positive("jitter", self.jitter)
-        for name in ("lengthscale_bounds", "sigma_f_bounds", "sigma_n_bounds"):
+        _choice("ours_goal_stop_rule", self.ours_goal_stop_rule, GOAL_STOP_RULES)
+        for name in ("lengthscale_bounds", "sigma_f_bounds", "sigma_n_bounds", "ours_lengthscale_bounds"):
             lo, hi = getattr(self, name)
             if not (0 < lo < hi and math.isfinite(hi)):
                 raise ConfigError(f"{name} must be 0 < low < high < inf, got {(lo, hi)}")

@@ -1,8 +1,14 @@
-"""The paper's method behind the predictor interface: ``ours`` and the ablation ``ours_frozen``.
+"""The paper's method behind the predictor interface: ``ours``, its ablation ``ours_frozen``, the
+form before the fold choice ``ours_untuned``, and full Bayes ``ours_nuts``.
 
-``ours``: goal inference (eq. 5) and the joint Monte Carlo rollout with mean grids (Algorithm 1).
-``ours_frozen``: the same with every agent's grid frozen at ``O_t`` (no coupling between agents).
-The point prediction is the sample mean over the ``S`` Monte Carlo samples.
+``ours``: goal inference (eq. 5) and the joint Monte Carlo rollout with mean grids (Algorithm 1),
+fitted with the options :func:`ours_config` sets for what the paper leaves open (lengthscale
+bounds, the true goal of a training pedestrian who stops), chosen on the training folds
+(``crowdgp sensitivity``). ``ours_frozen``: the same fit with every agent's grid frozen at
+``O_t`` (no coupling between agents). ``ours_untuned``: the same model fitted with the config's
+shared ``lengthscale_bounds`` and ``goal_stop_rule`` (the form before the choice, on the same
+data and goal rule as ``ours_nuts``, whose full-Bayes counterpart it is). The point prediction is
+the sample mean over the ``S`` Monte Carlo samples.
 """
 
 from __future__ import annotations
@@ -25,6 +31,16 @@ from crowdgp.scene import Scene
 
 #: the table names of the paper's model and of its frozen-grid ablation (the same fit)
 PAPER_METHOD, FROZEN_METHOD = "ours", "ours_frozen"
+#: the paper's model with the shared options (before the fold choice)
+UNTUNED_METHOD = "ours_untuned"
+
+
+def ours_config(config: Config) -> Config:
+    """The config of ``ours``'s fit: ``config`` with ``ours_lengthscale_bounds`` and
+    ``ours_goal_stop_rule`` as its ``lengthscale_bounds`` and ``goal_stop_rule``."""
+    return config.replace(lengthscale_bounds=config.ours_lengthscale_bounds,
+                          goal_stop_rule=config.ours_goal_stop_rule)
+
 
 class OursPredictor:
     """Vemula et al. (2017) with MAP hyperparameters (or any ``(K, G, 2)`` hyperparameter draws).
@@ -74,7 +90,7 @@ class OursPredictor:
 
 
 def _fit_for(scene: Scene, config: Config, fit: InteractionFit | None) -> InteractionFit:
-    return fit if fit is not None else train(scene, config).fit
+    return fit if fit is not None else train(scene, ours_config(config)).fit
 
 
 #: Table I of Vemula et al. 2017 (pixels, the ``paper`` protocol, H = 1, 2, 5, 10, 20)
@@ -83,7 +99,8 @@ TABLE_I_OURS = {"ade": (4.42, 6.14, 12.09, 21.52, 34.63), "fde": (4.42, 7.78, 19
 
 @register(PAPER_METHOD, reads="fit", sampled=True, cost=3, published=TABLE_I_OURS, paper_model=True)
 def build_ours(scene: Scene, split: Split, config: Config, *, fit: InteractionFit | None = None) -> OursPredictor:
-    """The paper's method; fits the model on ``split`` (the config's first pedestrians) if not given."""
+    """The paper's method; fits the model (:func:`ours_config`) on the config's first pedestrians
+    if ``fit`` is not given."""
     return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="mean", name=PAPER_METHOD)
 
 
@@ -93,7 +110,14 @@ def build_ours_frozen(scene: Scene, split: Split, config: Config, *, fit: Intera
     return OursPredictor(_fit_for(scene, config, fit), config, grid_mode="frozen", name=FROZEN_METHOD)
 
 
-@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of=PAPER_METHOD)
+@register(UNTUNED_METHOD, sampled=True, cost=3)
+def build_ours_untuned(scene: Scene, split: Split, config: Config) -> OursPredictor:
+    """The paper's method fitted with the config's shared ``lengthscale_bounds`` and
+    ``goal_stop_rule`` (module docstring), on the config's first pedestrians."""
+    return OursPredictor(train(scene, config).fit, config, grid_mode="mean", name=UNTUNED_METHOD)
+
+
+@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of=UNTUNED_METHOD)
 def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior=None,
                     fit: InteractionFit | None = None, num_draws: int | None = None):
     """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).

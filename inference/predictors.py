@@ -71,7 +71,7 @@ RESOURCES = ("fit", "posterior", "motion_posterior")
 #: the file of each posterior resource in a run's folder
 RESOURCE_FILES = {"posterior": "posterior.nc", "motion_posterior": "motion_posterior.nc"}
 #: the methods ``crowdgp reproduce`` evaluates by default, in the order of its outputs
-DEFAULT_METHODS = ("ours", "ours_frozen", "igp", "constant_velocity", "social_force", "crowdgp", "crowdgp_cal")
+DEFAULT_METHODS = ("ours", "ours_frozen", "ours_untuned", "igp", "constant_velocity", "social_force", "crowdgp", "crowdgp_cal")
 #: the horizons of the paper's Table I
 PAPER_HORIZONS = (1, 2, 5, 10, 20)
 

@@ -67,13 +67,18 @@ print(f"{scene.source}: {len(scene.ped_ids)} pedestrians, {len(scene.frames)} fr
 
 # %% [markdown]
 # ## 2. MAP fit (the paper): 2G GPs from occupancy grids to velocities (eqs. 3-4)
+# `ours` is fitted with the lengthscale bounds and the goal rule for pedestrians who stop that
+# the training folds chose (`ours_config`, `crowdgp sensitivity`); `ours_untuned` with the
+# shared ones, which the NUTS posterior below also uses.
 
 # %%
 from crowdgp.analysis.hyperparams import hyperparameter_table
+from crowdgp.inference.ours_predictor import ours_config
 from crowdgp.inference.training import train
 
-trained = train(scene, config)
+trained = train(scene, ours_config(config))
 fit = trained.fit
+untuned = train(scene, config).fit
 print(hyperparameter_table(fit, scene.destinations_px))
 
 # %% [markdown]
@@ -101,11 +106,12 @@ print(f"report: {report.markdown}")
 
 # %% [markdown]
 # ## 5. MAP point vs posterior median and 94% interval
+# The MAP of the posterior's own training goals: `ours_untuned`'s fit.
 
 # %%
 from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_markdown
 
-side_by_side = map_vs_posterior(fit, posterior.tree)
+side_by_side = map_vs_posterior(untuned, posterior.tree)
 print(map_vs_posterior_markdown(side_by_side))
 
 # %% [markdown]

@@ -28,6 +28,7 @@ from crowdgp.inference import training
 from crowdgp.cli import main
 from crowdgp.config import Config, quick_config
 from crowdgp.inference.model_file import load_model
+from crowdgp.inference.ours_predictor import ours_config
 
 FRAME, ROBOT, ROBOT_GOAL = 4325, 75, 1
 SUBCOMMANDS = [["data"], ["data", "fetch"], ["data", "info"], ["fit"], ["predict"], ["reproduce"]]
@@ -71,7 +72,7 @@ def work(tmp_path_factory) -> Path:
 def fitted(eth_dir, work):
     """``crowdgp fit --quick``: (return code, stdout, model path, reports folder)."""
     model, reports = work / "tmp" / "model.nc", work / "tmp" / "rep"
-    rc, out, err = run_cli(["fit", "--data", eth_dir, "--out", model, "--reports", reports, *TINY])
+    rc, out, err = run_cli(["fit", "--data", eth_dir, "--out", model, "--reports", reports, "--no-profile", *TINY])
     assert rc == 0, err
     return rc, out, model, reports
 
@@ -151,11 +152,15 @@ def test_fit_prints_the_table_and_writes_model_and_figures(fitted, eth_scene):
     assert f"model written to {model}" in out
     loaded = load_model(model)
     assert loaded.data_hash == eth_scene.data_hash
-    assert loaded.config == TINY_CONFIG
+    assert loaded.config == ours_config(TINY_CONFIG)  # `ours`'s fit: its own bounds and goal rule
+    assert loaded.config.lengthscale_bounds == TINY_CONFIG.ours_lengthscale_bounds
     assert loaded.fit.hyper.sigma_f.shape == (eth_scene.num_goals, 2)
     assert loaded.fit.hyper.lengthscale.shape == (eth_scene.num_goals, 2, 16)
     for name in ("lengthscales.png", "training_tracks.png"):
         assert (reports / name).read_bytes()[:8] == PNG_MAGIC
+    report = (reports / "fit_report.txt").read_text()
+    assert "fitted constant means" in report and lines[header] in report
+    assert not (reports / "mean_profile.png").exists()  # --no-profile
 
 
 # --- predict ------------------------------------------------------------------------------------

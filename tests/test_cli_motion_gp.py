@@ -204,10 +204,20 @@ def test_ablation_user_errors_exit_2(eth_dir, work, argv, message):
 
 def test_fit_ours_writes_nothing_outside_the_folder_of_its_output(ours_model):
     out, cwd, files = ours_model
-    assert files == {"DIR/model.nc", "DIR/model_lengthscales.png", "DIR/model_training_tracks.png"}
-    for name in ("model_lengthscales.png", "model_training_tracks.png"):
+    assert files == {"DIR/model.nc", "DIR/model_lengthscales.png", "DIR/model_training_tracks.png",
+                     "DIR/model_mean_profile.png", "DIR/model_mean_profile.csv", "DIR/model_fit_report.txt"}
+    for name in ("model_lengthscales.png", "model_training_tracks.png", "model_mean_profile.png"):
         assert (cwd / "DIR" / name).read_bytes()[:8] == PNG_MAGIC
     assert "figures: DIR/model_lengthscales.png, DIR/model_training_tracks.png" in out
+    # the profile of the log marginal likelihood along every GP's mean, in the fit report
+    report = (cwd / "DIR" / "model_fit_report.txt").read_text()
+    gps = [line for line in report.splitlines() if line.startswith("  goal ")]
+    assert len(gps) == 8 and all("at the fitted mean" in line and "at the data mean" in line for line in gps)
+    rows = list(csv.DictReader((cwd / "DIR" / "model_mean_profile.csv").open()))
+    assert {(r["goal"], r["axis"]) for r in rows} == {(str(g), a) for g in range(4) for a in "xy"}
+    for g, a in {(r["goal"], r["axis"]) for r in rows}:
+        own = [r for r in rows if (r["goal"], r["axis"]) == (g, a)]
+        assert {own[0]["fitted"], own[0]["data_mean"]} <= {r["mean_px_per_step"] for r in own}
 
 
 def test_fit_crowdgp_writes_only_its_model_file(cg_model, eth_scene):

@@ -25,7 +25,7 @@ from crowdgp.inference.predictors import (
     with_full_bayes,
 )
 
-TABLE_METHODS = {"ours", "ours_frozen", "ours_nuts", "igp", "constant_velocity", "social_force",
+TABLE_METHODS = {"ours", "ours_frozen", "ours_untuned", "ours_nuts", "igp", "constant_velocity", "social_force",
                  "crowdgp", "crowdgp_nuts", "crowdgp_cal", "crowdgp_nuts_cal"}
 
 
