@@ -1,0 +1,87 @@
+"""Pointwise log-likelihoods of a GP's non-factorised Gaussian density, one term per group.
+
+The training pairs of one pedestrian are not independent of each other, nor of the other
+pedestrians' pairs: ``y ~ N(m, Sigma)`` with ``Sigma = K + sigma_n^2 I`` (eqs. 3-4) has no
+per-observation factorisation. The units a statistician can defend are whole pedestrians (all
+of a pedestrian's pairs held out together), with two closed forms for a Gaussian model
+(Burkner, Gabry & Vehtari 2021, "Efficient leave-one-out cross-validation for Bayesian
+non-factorized normal and Student-t models"):
+
+- **Leave one group out**: ``log p(y_S | y_-S, theta)``. With ``Q = Sigma^-1`` and
+  ``g = Q (y - m)``, the conditional of block ``S`` has covariance ``Q_SS^-1`` and residual
+  ``y_S - E[y_S | y_-S] = Q_SS^-1 g_S``, so
+
+      log p(y_S | y_-S) = -1/2 g_S' Q_SS^-1 g_S + 1/2 log det Q_SS - |S|/2 log(2 pi).
+
+  One ``n x n`` inverse for all groups, then one ``|S| x |S|`` solve per group (masked to a fixed
+  shape, so the groups are a ``vmap``).
+- **Chain rule**: ``log p(y_g | y_<g, theta)`` for the groups in index order, from the Cholesky
+  factor of ``Sigma`` with rows sorted by group: each row's whitened term is the conditional
+  density of that observation given every earlier row, so the terms of a group sum to the
+  group's conditional and all terms sum to ``log N(y | m, Sigma)``.
+
+Padded rows (``group = -1``) belong to no group; the covariances here treat them as independent
+unit-variance entries (:func:`crowdgp.models.gp.masked_cov`), so they change no term.
+
+Shapes: ``y, mean (n,)``, ``cov (n, n)``, ``groups (n,)`` ints in ``[0, num_groups)`` or -1;
+results ``(num_groups,)`` in nats (0 for a group without rows). Velocities in px/step.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+from crowdgp.models.gp import LOG_2PI, Hyper, masked_cov
+
+Array = jax.Array
+
+
+@functools.partial(jax.jit, static_argnames=("num_groups",))
+def group_loo_log_density(y: ArrayLike, mean: ArrayLike, cov: ArrayLike, groups: ArrayLike,
+                          num_groups: int) -> Array:
+    """``log p(y_S | y_-S)`` of every group ``S`` (module docstring)."""
+    chol = jnp.linalg.cholesky(cov)
+    eye = jnp.eye(cov.shape[0], dtype=cov.dtype)
+    precision = jax.scipy.linalg.cho_solve((chol, True), eye)
+    g = precision @ (y - mean)
+
+    def one(k):
+        s = groups == k
+        block = jnp.where(s[:, None] & s[None, :], precision, 0.0) + jnp.diag(jnp.where(s, 0.0, 1.0))
+        c = jnp.linalg.cholesky(block)
+        gs = jnp.where(s, g, 0.0)
+        x = jax.scipy.linalg.cho_solve((c, True), gs)
+        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(c)))  # the identity rows add 0
+        return -0.5 * gs @ x + 0.5 * logdet - 0.5 * jnp.sum(s) * LOG_2PI
+
+    return jax.vmap(one)(jnp.arange(num_groups))
+
+
+@functools.partial(jax.jit, static_argnames=("num_groups",))
+def group_sequential_log_density(y: ArrayLike, mean: ArrayLike, cov: ArrayLike, groups: ArrayLike,
+                                 num_groups: int) -> Array:
+    """``log p(y_g | y_<g)`` of every group ``g`` in index order (module docstring)."""
+    key = jnp.where(groups < 0, num_groups, groups)  # padded rows last: they condition nothing
+    order = jnp.argsort(key, stable=True)
+    chol = jnp.linalg.cholesky(cov[order][:, order])
+    z = jax.scipy.linalg.solve_triangular(chol, (y - mean)[order], lower=True)
+    rows = -0.5 * z**2 - jnp.log(jnp.diagonal(chol)) - 0.5 * LOG_2PI
+    return jax.ops.segment_sum(rows, key[order], num_segments=num_groups + 1)[:num_groups]
+
+
+@functools.partial(jax.jit, static_argnames=("num_groups", "jitter"))
+def gp_group_terms(hyper: Hyper, x: ArrayLike, y: ArrayLike, groups: ArrayLike, num_groups: int,
+                   jitter: float) -> tuple[Array, Array]:
+    """Both pointwise forms for one GP of eq. 3 on raw pairs: ``x (n, D)`` grids, ``y (n,)`` one
+    velocity axis, ``groups (n,)`` pedestrian indices (-1 padded). Returns ``(loo, sequential)``,
+    each ``(num_groups,)``; ``sequential.sum()`` is eq. 4's log marginal likelihood."""
+    mask = groups >= 0
+    cov = masked_cov(hyper, x, jnp.full(y.shape, hyper.sigma_n**2), mask, jitter)
+    mean = jnp.where(mask, hyper.mean, 0.0)
+    y = jnp.where(mask, y, 0.0)
+    return (group_loo_log_density(y, mean, cov, groups, num_groups),
+            group_sequential_log_density(y, mean, cov, groups, num_groups))
