@@ -13,7 +13,8 @@ from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.models.gp import Hyper, collapsed_noise, condition, predict_one
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the non-interactive Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -22,8 +23,9 @@ def _plt():
     return plt
 
 
-def _save(fig, path: str | Path, dpi: int = 120) -> Path:
-    plt = _plt()
+def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+    """Write ``fig`` atomically to ``path`` (format from its suffix, PNG without one), close it."""
+    plt = pyplot()
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or "png")
@@ -32,7 +34,7 @@ def _save(fig, path: str | Path, dpi: int = 120) -> Path:
 
 
 def _scene_axes(ax, scene):
-    plt = _plt()
+    plt = pyplot()
     if scene.reference_image is not None:
         img = plt.imread(scene.reference_image)
         img = img.astype(np.float64) / (255.0 if img.dtype.kind in "ui" else 1.0)
@@ -50,7 +52,7 @@ def _scene_axes(ax, scene):
 
 def plot_forecast(scene, forecast, path: str | Path, *, max_clouds: int = 100) -> Path:
     """Observed paths, sample clouds, the predicted mean and the true future (Fig. 3)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(9, 7), constrained_layout=True)
     _scene_axes(ax, scene)
     colors = plt.get_cmap("tab20")
@@ -75,7 +77,7 @@ def plot_forecast(scene, forecast, path: str | Path, *, max_clouds: int = 100) -
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(f"frame {forecast.frame}: {len(forecast.agent_ids)} agents, H = {h}, "
                  f"S = {forecast.samples_px.shape[0]}")
-    return _save(fig, path, dpi=90)
+    return save_figure(fig, path, dpi=90)
 
 
 def goal_direction_cells(goal_px, agent_px, grid_size: int) -> np.ndarray:
@@ -119,7 +121,7 @@ def learned_velocities(fit: InteractionFit, goal: int, grids: np.ndarray, jitter
 def plot_learned_behaviour(fit: InteractionFit, goal: int, destinations_px, agent_px, grid_size: int,
                            path: str | Path, jitter: float = 1e-8) -> Path:
     """The learned behaviour figure (Fig. 4): mean velocity for hand-made grids of one goal."""
-    plt = _plt()
+    plt = pyplot()
     towards = goal_direction_cells(destinations_px[goal], agent_px, grid_size)
     cases = learned_behaviour_grids(towards, grid_size)
     vel = learned_velocities(fit, goal, np.stack(list(cases.values())), jitter)
@@ -139,4 +141,4 @@ def plot_learned_behaviour(fit: InteractionFit, goal: int, destinations_px, agen
         ax.set_xticks([])
         ax.set_yticks([])
     fig.suptitle(f"goal {goal}: predicted mean velocity (red x, blue y); green = cells towards the goal")
-    return _save(fig, path)
+    return save_figure(fig, path)

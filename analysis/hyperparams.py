@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowdgp.analysis.figures import pyplot, save_figure
 from crowdgp.atomic import atomic_path
 from crowdgp.inference.map_fit import AXES, InteractionFit
 
@@ -44,10 +45,7 @@ def hyperparameter_table(fit: InteractionFit, destinations_px: np.ndarray | None
 
 def plot_lengthscales(fit: InteractionFit, path: str | Path, destinations_px: np.ndarray | None = None) -> Path:
     """Figure of the ``M x M`` lengthscale maps (log10 colour) per goal (columns) and axis (rows)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     m2 = fit.hyper.lengthscale.shape[-1]
     m = int(round(np.sqrt(m2)))
@@ -74,21 +72,14 @@ def plot_lengthscales(fit: InteractionFit, path: str | Path, destinations_px: np
             ax.set_yticks([])
     fig.colorbar(im, ax=axes, shrink=0.8, label="log10 lengthscale (short = relevant cell)")
     fig.suptitle("ARD lengthscales per grid cell (image axes; + = agent)")
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def plot_mean_profile(profile, path: str | Path) -> Path:
     """The profile log marginal likelihood along each GP's mean
     (:class:`~crowdgp.inference.mean_check.MeanProfile`), relative to its maximum over the grid;
     the fitted mean (solid) and the data mean +- 2 clustered standard errors (dashed, band)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     c = profile.check
     g_n = profile.values.shape[0]
@@ -112,11 +103,7 @@ def plot_mean_profile(profile, path: str | Path) -> Path:
                 ax.set_ylabel("profile log ML - max (nats)", fontsize=8)
     axes[0, 0].legend(fontsize=7)
     fig.suptitle("Profile log marginal likelihood along the constant mean (other hyperparameters re-maximised)")
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def plot_training_tracks(scene, train_ids, goals, path: str | Path) -> Path:

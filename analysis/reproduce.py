@@ -106,8 +106,9 @@ def _fit_stage(scene, config, out: Path, cache, stages):
         return load_model(out / "model.nc").fit
     from crowdgp.inference.ours_predictor import ours_config
 
-    fit = stages.run("fit", train, scene, ours_config(config)).fit
-    save_model(out / "model.nc", fit, ours_config(config), scene.data_hash, scene.destinations_px)
+    fit_config = ours_config(config)
+    fit = stages.run("fit", train, scene, fit_config).fit
+    save_model(out / "model.nc", fit, fit_config, scene.data_hash, scene.destinations_px)
     write_text(out / "hyperparameters.txt", hyperparameter_table(fit, scene.destinations_px) + "\n")
     plot_lengthscales(fit, out / "lengthscales.png", scene.destinations_px)
     cache.store("fit", key, [out / "model.nc", out / "hyperparameters.txt", out / "lengthscales.png"])

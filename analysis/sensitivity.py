@@ -233,8 +233,13 @@ def rows_csv(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _index(rows: Sequence[dict]) -> dict:
+    """``{(variant, protocol, quantity, metric, horizon): row}``."""
+    return {(r["variant"], r["protocol"], r["quantity"], r["metric"], r["horizon"]): r for r in rows}
+
+
 def _cells(rows: Sequence[dict]):
-    idx = {(r["variant"], r["protocol"], r["quantity"], r["metric"], r["horizon"]): r for r in rows}
+    idx = _index(rows)
 
     def cell(key, digits=2):
         r = idx.get(key)
@@ -277,9 +282,10 @@ _LEGEND = ("ADE / FDE of `ours` (the paper's joint rollout, mean grids) in px, m
 
 
 def markdown(rows: list[dict], results: Sequence[VariantResult], config: Config, folds: Sequence[Fold],
-             stride: int) -> str:
-    """The fold report: the variant table, the choice it makes, the pedestrians per goal."""
-    chosen, means = fold_choice(rows, config)
+             stride: int, choice: tuple[str, dict[str, float]]) -> str:
+    """The fold report: the variant table, the choice it makes (:func:`fold_choice` of ``rows``),
+    the pedestrians per goal."""
+    chosen, means = choice
     extra = (("goal acc. (5 steps)", ("", "goal accuracy", "after 5 steps", 0)),
              ("log density", ("", "held-out log density", "nats per pair", 0)))
     lines = ["# The paper's open choices on the training folds", "",
@@ -329,7 +335,7 @@ def findings_of_test_part(rows: Sequence[dict], names: Sequence[str], config: Co
     """Sentences computed from the test-part rows: how far ``ours``'s longest-horizon ADE moves
     with the choices, and how much of the coupling penalty survives each of them."""
     h = config.max_horizon
-    idx = {(r["variant"], r["protocol"], r["quantity"], r["metric"], r["horizon"]): r for r in rows}
+    idx = _index(rows)
     out = []
     for protocol in PROTOCOLS:
         ade = {v: idx[(v, protocol, PAPER_METHOD, "ade", h)] for v in names if (v, protocol, PAPER_METHOD, "ade", h) in idx}
@@ -397,7 +403,7 @@ def sensitivity(scene: Scene, config: Config, out_dir: str | Path, *, variants: 
     chosen, means = fold_choice(rows, config)
     out = Path(out_dir)
     write_text(out / "sensitivity.csv", rows_csv(rows))
-    write_text(out / "sensitivity.md", markdown(rows, results, config, folds, stride))
+    write_text(out / "sensitivity.md", markdown(rows, results, config, folds, stride, (chosen, means)))
     text = _run_json(scene, config, results, t0, folds=[
         {"index": f.index, "first_frame": int(scene.frames[f.lo]), "last_frame": int(scene.frames[f.hi]),
          "pool": len(f.pool), "held": len(f.held)} for f in folds], frame_stride=stride,

@@ -124,16 +124,14 @@ def cmd_fit(args) -> int:
     from crowdgp.inference.ours_predictor import ours_config
 
     config = ours_config(config)  # the fit of `ours` (its lengthscale bounds and goal rule)
-    print(f"fitting {2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
-          f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule}) on the first "
-          f"{config.num_train} pedestrians of {scene.source} ...", flush=True)
+    model = (f"{2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
+             f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule})")
+    print(f"fitting {model} on the first {config.num_train} pedestrians of {scene.source} ...", flush=True)
     t0 = time.perf_counter()
     trained = train(scene, config)
     elapsed = time.perf_counter() - t0
-    report = [f"{2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
-              f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule}), the first "
-              f"{config.num_train} pedestrians of {scene.source.name} (data sha256 {scene.data_hash[:12]})", "",
-              hyperparameter_table(trained.fit, scene.destinations_px)]
+    report = [f"{model}, the first {config.num_train} pedestrians of {scene.source.name} (data sha256 "
+              f"{scene.data_hash[:12]})", "", hyperparameter_table(trained.fit, scene.destinations_px)]
     print(report[-1])
     if config.mean_function != "zero":
         from crowdgp.inference.mean_check import check_means, mean_check_table, mean_warnings
