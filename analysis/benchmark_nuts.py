@@ -4,7 +4,7 @@ Two measurements:
 
 1. **Effective samples per second, collapsed vs dense** (one GP, the same short run on both
    sides, timed in this process): crowdgp's model (the exact collapsed marginal likelihood on
-   distinct grids, :class:`crowdgp.models.interaction.CollapsedGPMarginal`) against the plain
+   distinct grids, :class:`crowdgp.models.interaction.GPMarginal`) against the plain
    dense NumPyro GP a user would write: ``MultivariateNormal(mean, K(X, X) + sigma_n^2 I)`` over
    every raw pair, same priors (:func:`crowdgp.models.interaction.sample_hyper`), same NUTS
    settings and seed. The GP is the one with the most training pairs. ESS/s = the smallest
@@ -61,8 +61,8 @@ def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200,
     """Collapsed vs dense NUTS on the GP with the most pairs (see the module docstring)."""
     from numpyro.infer import MCMC, NUTS, init_to_median
 
-    from crowdgp.inference.map_fit import collapse_goal_data
-    from crowdgp.inference.nuts_fit import blas_one_thread, make_mcmc, trim_one
+    from crowdgp.inference.map_fit import goal_pairs
+    from crowdgp.inference.nuts_fit import blas_one_thread, gp_data, make_mcmc, run_one
     from crowdgp.models.features import pairs_by_goal, train_split
 
     split = train_split(scene, config.num_train)
@@ -70,16 +70,16 @@ def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200,
     g = int(np.argmax([len(p.velocities) for p in goal_data.pairs]))
     a = 0
     pairs = goal_data.pairs[g]
-    one = trim_one(collapse_goal_data(goal_data), g, a)
+    one = gp_data(*goal_pairs(goal_data), np.unique(pairs.ped_ids), g, a)
     key = jax.random.key(seed)
-    out = {"goal": g, "axis": "x", "pairs": int(len(pairs.velocities)), "distinct": int(one.inputs.shape[2]),
+    out = {"goal": g, "axis": "x", "pairs": int(len(pairs.velocities)), "distinct": int(one.data.inputs.shape[2]),
            "num_chains": num_chains, "num_warmup": num_warmup, "num_samples": num_samples}
     with blas_one_thread():
         mcmc = make_mcmc(mean_function="constant", jitter=config.jitter, num_chains=num_chains,
                          num_warmup=num_warmup, num_samples=num_samples, target_accept=config.nuts_target_accept,
                          max_tree_depth=config.nuts_max_tree_depth, chain_method="sequential", progress=False)
         t0 = time.perf_counter()
-        mcmc.run(key, one)
+        run_one(mcmc, one, key)
         out["collapsed_seconds"] = time.perf_counter() - t0
         samples = {k: np.asarray(v)[..., 0, 0, :] if v.ndim > 4 else np.asarray(v)[..., 0, 0]
                    for k, v in mcmc.get_samples(group_by_chain=True).items()}

@@ -96,7 +96,8 @@ def sampler_checks(tree: xr.DataTree) -> xr.Dataset:
     if "reached_max_tree_depth" in stats:
         out["max_depth_hits"] = stats["reached_max_tree_depth"].sum(("chain", "draw"))
     out["tree_depth_max"] = stats["tree_depth"].max(("chain", "draw"))
-    out["step_size"] = stats["step_size"].mean(("chain", "draw"))
+    if "step_size" in stats:
+        out["step_size"] = stats["step_size"].mean(("chain", "draw"))
     bfmi = arviz_stats.bfmi(stats[["energy"]])  # one value per chain and GP
     out["bfmi_min"] = bfmi["energy"].min("chain")
     return out
@@ -127,11 +128,15 @@ def convergence_warnings(summary: xr.Dataset, checks: xr.Dataset, num_draws_tota
             )
     div = int(checks["divergences"].sum())
     if div:
-        where = [f"goal {g} axis {a}: {int(checks['divergences'].sel(goal=g, axis=a))}"
-                 for g in checks["goal"].values for a in checks["axis"].values
-                 if int(checks["divergences"].sel(goal=g, axis=a))]
+        if "goal" in checks["divergences"].dims:
+            where = [f"goal {g} axis {a}: {int(checks['divergences'].sel(goal=g, axis=a))}"
+                     for g in checks["goal"].values for a in checks["axis"].values
+                     if int(checks["divergences"].sel(goal=g, axis=a))]
+            where = f" ({'; '.join(where)})"
+        else:
+            where = ""
         warnings.append(
-            f"{div} divergent transitions after warmup ({'; '.join(where)}): the sampler met curvature it "
+            f"{div} divergent transitions after warmup{where}: the sampler met curvature it "
             "could not integrate, and the draws may be biased away from those regions. Raise "
             "target_accept (e.g. 0.95) or reparameterise; do not ignore them."
         )
@@ -143,11 +148,31 @@ def convergence_warnings(summary: xr.Dataset, checks: xr.Dataset, num_draws_tota
     low = checks["bfmi_min"] < BFMI_MIN
     if bool(low.any()):
         warnings.append(
-            f"E-BFMI below {BFMI_MIN} for {int(low.sum())} GP(s) (lowest {float(checks['bfmi_min'].min()):.2f}): "
+            f"E-BFMI below {BFMI_MIN} for {int(low.sum())} sampler(s) (lowest {float(checks['bfmi_min'].min()):.2f}): "
             "the momentum resampling explores the energy distribution poorly (heavy tails / funnel); "
             "the sampler may not explore the posterior fully."
         )
     return warnings
+
+
+def posterior_warnings(tree: xr.DataTree) -> list[str]:
+    """The warnings of :func:`convergence_warnings` for any NUTS tree (one sampler or the GPs'
+    concatenation): ArviZ's summary of every posterior variable and the sampler checks."""
+    import arviz_stats
+
+    post = tree["posterior"].to_dataset()
+    summary = arviz_stats.summary(post, fmt="xarray", round_to="none")
+    num_total = post.sizes["chain"] * post.sizes["draw"]
+    warnings = convergence_warnings(summary, sampler_checks(tree), num_total)
+    if post.sizes["chain"] < 2:
+        warnings.append("only one chain: R-hat cannot compare chains (split R-hat only).")
+    return warnings
+
+
+def warnings_markdown(warnings: list[str]) -> list[str]:
+    """The "Sampler warnings" section of a report (markdown lines)."""
+    return ["## Sampler warnings", ""] + ([f"- **WARNING**: {w}" for w in warnings] or [
+        f"- none: R-hat <= {RHAT_MAX}, ESS >= {ESS_MIN}, no divergences, E-BFMI >= {BFMI_MIN}."])
 
 
 def shortest_lengthscales(tree: xr.DataTree, goal: int, axis: str, k: int = 3) -> list[int]:

@@ -143,6 +143,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bo
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
     from crowdgp.analysis.diagnostics import diagnostics_report
+    from crowdgp.analysis.loo_report import loo_report
     from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.nuts_fit import run_nuts_fit
@@ -160,6 +161,8 @@ def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bo
                     lambda src: load_posterior(src).data_hash, scene.data_hash, sample)
     loaded = load_posterior(target)
     report = stages.run("diagnostics", diagnostics_report, loaded.tree, out / "diagnostics")
+    if "log_likelihood" in loaded.tree.children:  # a posterior file sampled before the group existed has none
+        stages.run("loo", loo_report, loaded.tree, out / "diagnostics")
     run_prior_check(scene, config, out / "diagnostics" / "prior_check.png")
     # the MAP of the posterior's own data and goal rule: ``ours_untuned``'s fit
     rows = map_vs_posterior(stages.run("fit (ours_untuned)", train, scene, config).fit, loaded.tree)
@@ -182,6 +185,7 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     ``run.json`` block."""
     import arviz as az
 
+    from crowdgp.analysis.diagnostics import posterior_warnings, warnings_markdown
     from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior, save_motion_posterior
     from crowdgp.inference.motion_gp.predictor import fit_motion_nuts_on
     from crowdgp.models.features import train_split
@@ -217,6 +221,7 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
     for name, row in summary.iterrows():
         md.append(f"| {name} | {row['mean']:.4g} | {row['sd']:.3g} | {row['eti89_lb']:.4g} | "
                   f"{row['eti89_ub']:.4g} | {row['r_hat']:.3f} | {row['ess_bulk']:.0f} | {row['ess_tail']:.0f} |")
+    md += [""] + warnings_markdown(posterior_warnings(tree))
     write_text(out / "motion_posterior_summary.md", "\n".join(md) + "\n")
     attrs = {k: tree.attrs[k] for k in ("num_chains", "num_warmup", "num_samples", "target_accept",
                                         "max_tree_depth", "chain_method", "inference", "wall_seconds",

@@ -90,9 +90,10 @@ def figure_paths(out: str | Path, reports: str | Path | None) -> dict[str, Path]
 def cmd_fit(args) -> int:
     from crowdgp.analysis.hyperparams import hyperparameter_table, plot_lengthscales, plot_training_tracks
     from crowdgp.atomic import write_text
-    from crowdgp.inference.training import train
+    from crowdgp import api
     from crowdgp.inference.model_file import save_model
-    from crowdgp.models.features import true_goals
+    from crowdgp.inference.training import Trained
+    from crowdgp.models.features import train_split, true_goals
 
     config = _load_config(args)
     if args.method == "crowdgp":
@@ -127,9 +128,9 @@ def cmd_fit(args) -> int:
     model = (f"{2 * scene.num_goals} GPs ({config.mean_function} mean, {config.prior} prior, lengthscales in "
              f"{list(config.lengthscale_bounds)}, stop rule {config.goal_stop_rule})")
     print(f"fitting {model} on the first {config.num_train} pedestrians of {scene.source} ...", flush=True)
-    t0 = time.perf_counter()
-    trained = train(scene, config)
-    elapsed = time.perf_counter() - t0
+    fitted = api.fit(scene, inference="ml" if config.prior == "flat" else "map", config=config)
+    elapsed = fitted.seconds
+    trained = Trained(fitted.model, train_split(scene, config.num_train), fitted.goal_data)
     report = [f"{model}, the first {config.num_train} pedestrians of {scene.source.name} (data sha256 "
               f"{scene.data_hash[:12]})", "", hyperparameter_table(trained.fit, scene.destinations_px)]
     print(report[-1])
@@ -171,25 +172,28 @@ def cmd_fit(args) -> int:
 def _fit_nuts(args, scene, config) -> int:
     """``crowdgp fit --inference nuts``: posterior file, diagnostics report, prior predictive check."""
     from crowdgp.analysis.diagnostics import diagnostics_report
+    from crowdgp import api
+    from crowdgp.analysis.loo_report import loo_report
     from crowdgp.analysis.prior_check import run_prior_check
-    from crowdgp.inference.nuts_fit import run_nuts_fit
     from crowdgp.inference.posterior_file import save_posterior
 
     print(f"NUTS for {2 * scene.num_goals} GPs ({config.mean_function} mean, weak priors): {config.nuts_chains} "
           f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "
           f"target acceptance {config.nuts_target_accept}", flush=True)
-    nf = run_nuts_fit(scene, config, progress=not args.no_progress, workers=_jobs(args))
+    nf = api.fit(scene, inference="nuts", config=config, progress=not args.no_progress, workers=_jobs(args))
     out = Path(args.out if args.out not in (None, "model.nc") else "posterior.nc")
-    save_posterior(out, nf.posterior, config, scene.data_hash, scene.destinations_px)
-    print(f"sampling time: {nf.wall_seconds:.1f} s (compilation included); posterior written to {out}")
+    save_posterior(out, nf.tree, config, scene.data_hash, scene.destinations_px)
+    print(f"sampling time: {nf.seconds:.1f} s (compilation included); posterior written to {out}")
     paths = figure_paths(out, args.reports)
-    report = diagnostics_report(nf.posterior, paths["diagnostics"])
+    report = diagnostics_report(nf.tree, paths["diagnostics"])
+    loo = loo_report(nf.tree, paths["diagnostics"])
     prior, _ = run_prior_check(scene, config, paths["prior_check"])
     for w in report.warnings:
         print(f"WARNING: {w}")
     if not report.warnings:
         print("diagnostics: every R-hat <= 1.01, every ESS >= 400, no divergences")
-    print(f"diagnostics report: {report.markdown}; prior predictive check: {prior}")
+    print(f"diagnostics report: {report.markdown}; PSIS-LOO and prior sensitivity: {loo}, "
+          f"{loo.with_name('psense.md')}; prior predictive check: {prior}")
     return 0
 
 

@@ -1,8 +1,9 @@
 """MAP / type-II maximum-likelihood fit of the 2G interaction GPs (Vemula et al. 2017, Sec. IV-C).
 
 The objective is the NumPyro model's own log joint density (:mod:`crowdgp.models.interaction`),
-evaluated with ``numpyro.infer.util.log_density``: log marginal likelihood (eq. 4) plus log prior
-(zero with ``prior="flat"``, the paper's type-II ML). Each GP is optimised on its own (the joint
+computed from the collapsed sufficient statistics (:func:`~crowdgp.models.interaction.collapsed_log_joint`,
+tested equal to ``numpyro.infer.util.log_density`` of the model on the raw velocities): log marginal
+likelihood (eq. 4) plus log prior (zero with ``prior="flat"``, the paper's type-II ML). Each GP is optimised on its own (the joint
 objective is a sum of independent terms) over log-hyperparameters with scipy's L-BFGS-B on the
 jitted JAX value and gradient, within the config's bounds; ``map_restarts`` extra starts (the
 first from unit scales, the others from jittered points), the best optimum kept. (``jax.scipy.optimize.minimize`` BFGS was seen to stop
@@ -33,12 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 from numpy.typing import NDArray
-from numpyro.infer.util import log_density
 
 from crowdgp.config import Config
 from crowdgp.models.features import GoalData
-from crowdgp.models.gp import Collapsed, Hyper, collapse, data_mean
-from crowdgp.models.interaction import interaction_model
+from crowdgp.models.gp import Collapsed, Hyper, PairLayout, collapse_pairs, data_mean
+from crowdgp.models.interaction import collapsed_log_joint
 from crowdgp.numerics import require_x64
 
 AXES = ("x", "y")
@@ -78,10 +78,18 @@ class InteractionFit(NamedTuple):
 
 def collapse_goal_data(goal_data: GoalData) -> Collapsed:
     """Collapse every goal's pairs per axis and stack to batch ``(G, 2)``, padded to one size."""
-    sizes = [len(np.unique(p.grids, axis=0)) for p in goal_data.pairs]
-    size = max(sizes)
+    return goal_pairs(goal_data)[0]
+
+
+def goal_pairs(goal_data: GoalData) -> tuple[Collapsed, PairLayout, jax.Array]:
+    """The data of :func:`crowdgp.models.interaction.interaction_model`, batch ``(G, 2)``: the
+    collapsed grids (:func:`collapse_goal_data`), the layout of the raw pairs (pedestrians as
+    groups) and the raw velocities ``(G, 2, n)`` px/step, padded to the largest goal."""
+    size = max(len(np.unique(p.grids, axis=0)) for p in goal_data.pairs)
+    num_pairs = max(len(p.velocities) for p in goal_data.pairs)
     per_goal = [
-        [collapse(p.grids, p.velocities[:, a], size) for a in range(2)] for p in goal_data.pairs
+        [collapse_pairs(p.grids, p.velocities[:, a], p.ped_ids, size, num_pairs) for a in range(2)]
+        for p in goal_data.pairs
     ]
     return jax.tree.map(lambda *xs: jnp.stack(xs), *[jax.tree.map(lambda *ys: jnp.stack(ys), *g) for g in per_goal])
 
@@ -101,9 +109,7 @@ def _unpack(u, num_cells: int, mean_function: str):
 def _neg_log_joint(u, data_one: Collapsed, mean_function: str, prior: str, jitter: float):
     num_cells = data_one.inputs.shape[-1]
     params = _unpack(u, num_cells, mean_function)
-    kwargs = dict(mean_function=mean_function, prior=prior, jitter=jitter)
-    logp, _ = log_density(interaction_model, (data_one,), kwargs, params)
-    return -logp
+    return -collapsed_log_joint(params, data_one, mean_function=mean_function, prior=prior, jitter=jitter)
 
 
 _value_and_grad = jax.jit(

@@ -18,9 +18,16 @@ This is the same target as one joint run, but (measured on ETH, 2-core CPU, BLAS
 - every GP gets its own step size, mass matrix and tree depth: a joint 152-dimensional run adapted
   one step size (0.27) to the hardest GP, 15 leapfrog steps per iteration for all eight.
 
-Each per-GP run is converted with ``arviz.from_numpyro`` (coords/dims ``goal``, ``axis``, ``cell``)
-and the eight trees are concatenated along ``goal`` and ``axis``; ``sample_stats`` (divergences,
-tree depth, energy, step size) thus keep ``goal``/``axis`` dims: each sampler is diagnosed on its own.
+The tree
+--------
+Each GP is one model's inference, so it gets its own complete child tree ``gp_<goal>_<axis>``
+(:mod:`crowdgp.inference.posterior_groups`): ``posterior``, ``sample_stats`` (one sampler:
+``plot_energy``, ``rhat``, ``ess`` work on it as on any model), ``log_likelihood`` (per training
+pedestrian, leave-one-pedestrian-out), ``log_prior``, ``prior``, ``prior_predictive``,
+``posterior_predictive`` and ``observed_data``. The root holds the joint view: ``posterior`` and
+``sample_stats`` concatenated along ``goal`` and ``axis`` (what the predictors read), the stacked
+``log_likelihood`` over every training pedestrian (``loo`` / ``compare`` on the whole model),
+``log_prior`` and ``prior`` with goal/axis dims, ``observed_data`` and ``constant_data``.
 
 BLAS threads
 ------------
@@ -45,9 +52,10 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
-from crowdgp.inference.map_fit import AXES, InteractionFit, collapse_goal_data, log_marginal
+from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs, log_marginal
+from crowdgp.inference.posterior_groups import GPData, assemble_groups, gp_groups, gp_name, gp_tree
 from crowdgp.models.features import GoalData
-from crowdgp.models.gp import Collapsed, Hyper
+from crowdgp.models.gp import Collapsed, Hyper, PairLayout
 from crowdgp.models.interaction import interaction_model
 from crowdgp.scene import Scene
 
@@ -60,13 +68,17 @@ class NutsFit(NamedTuple):
     """Result of :func:`fit_nuts`.
 
     Attributes:
-        posterior: ArviZ ``DataTree`` with groups ``posterior`` (sites with dims chain, draw, goal,
-            axis[, cell]), ``sample_stats`` (chain, draw, goal, axis) and ``constant_data`` (the
-            collapsed training data, dims goal, axis, distinct[, cell]).
+        posterior: ArviZ ``DataTree`` (module docstring): at the root ``posterior`` (sites with
+            dims chain, draw, goal, axis[, cell]), ``sample_stats`` (chain, draw, goal, axis),
+            ``log_likelihood`` (chain, draw, pedestrian), ``log_prior``, ``prior``,
+            ``observed_data`` (pair, axis) and ``constant_data`` (the collapsed training data,
+            dims goal, axis, distinct[, cell], and each pair's goal, pedestrian and frame); one
+            complete child tree per GP.
         fit: an :class:`InteractionFit` at the posterior median (for "own+train" conditioning, the
             learned-behaviour figure and MAP-shaped consumers); ``converged`` is "R-hat <= 1.01 and
             no divergence" per GP, ``objective`` is NaN (no optimum).
-        seconds: ``(G, 2)`` wall time of each GP's sampler (compilation included), s.
+        seconds: ``(G, 2)`` wall time of each GP's sampler (compilation included; the groups
+            computed after it are in the tree's ``groups_seconds`` attribute), s.
         wall_seconds: total wall time, s.
     """
 
@@ -94,6 +106,15 @@ def trim_one(data: Collapsed, g: int, a: int, trim: bool = True) -> Collapsed:
     return jax.tree.map(lambda x: x[g : g + 1, a : a + 1, :n], data)
 
 
+def gp_data(data: Collapsed, layout: PairLayout, velocity, pedestrians, g: int, a: int,
+            trim: bool = True) -> GPData:
+    """GP ``(g, a)``'s data with batch ``(1, 1)``: :func:`trim_one` and its raw pairs (a prefix
+    too), cut to its own pairs with ``trim``."""
+    n = int(np.asarray(layout.mask)[g, a].sum()) if trim else layout.mask.shape[-1]
+    cut = lambda x: x[g : g + 1, a : a + 1, :n]  # noqa: E731
+    return GPData(trim_one(data, g, a, trim), jax.tree.map(cut, layout), cut(velocity), np.asarray(pedestrians))
+
+
 def make_mcmc(*, mean_function: str, jitter: float, num_chains: int, num_warmup: int, num_samples: int,
               target_accept: float, max_tree_depth: int, chain_method: str, progress: bool):
     """A NumPyro ``MCMC`` over :func:`interaction_model` with ``jit_model_args=True``.
@@ -110,9 +131,9 @@ def make_mcmc(*, mean_function: str, jitter: float, num_chains: int, num_warmup:
                 chain_method=chain_method, progress_bar=progress, jit_model_args=True)
 
 
-def run_one(mcmc, data_one: Collapsed, key):
+def run_one(mcmc, gp: GPData, key):
     """Sample one GP (data batch ``(1, 1)``) with ``mcmc``; returns ``mcmc``."""
-    mcmc.run(key, data_one, extra_fields=EXTRA_FIELDS)
+    mcmc.run(key, gp.data, gp.layout, gp.velocity, extra_fields=EXTRA_FIELDS)
     return mcmc
 
 
@@ -121,9 +142,9 @@ def _to_tree(mcmc, g: int, a: int, num_cells: int) -> tuple[xr.Dataset, xr.Datas
     import arviz_base
 
     dims = {"sigma_f": ["goal", "axis"], "sigma_n": ["goal", "axis"], "mean": ["goal", "axis"],
-            "lengthscale": ["goal", "axis", "cell"], "velocity": ["goal", "axis", "distinct"]}
+            "lengthscale": ["goal", "axis", "cell"], "velocity": ["goal", "axis", "pair"]}
     coords = {"goal": [g], "axis": [AXES[a]], "cell": np.arange(num_cells)}
-    tree = arviz_base.from_numpyro(mcmc, coords=coords, dims=dims)
+    tree = arviz_base.from_numpyro(mcmc, coords=coords, dims=dims, log_likelihood=False)
     post = tree["posterior"].to_dataset()
     stats = tree["sample_stats"].to_dataset()
     stats = stats.expand_dims({"goal": [g], "axis": [AXES[a]]}).transpose("chain", "draw", "goal", "axis", ...)
@@ -215,14 +236,15 @@ def median_fit(tree: xr.DataTree, jitter: float = 1e-8) -> InteractionFit:
 
 class _GPJob(NamedTuple):
     """One GP's sampling, as plain data for a worker process: goal ``g``, axis ``a``, its trimmed
-    collapsed data (NumPy), its key (:func:`_key_parts`), the MCMC settings."""
+    data (NumPy), its key (:func:`_key_parts`), the MCMC settings and the prior draws to make."""
 
     g: int
     a: int
-    data: Collapsed
+    data: GPData
     key: tuple
     num_cells: int
     settings: dict
+    num_prior_draws: int
     progress: bool
 
 
@@ -231,7 +253,9 @@ class _GPResult(NamedTuple):
     a: int
     posterior: xr.Dataset
     stats: xr.Dataset
+    groups: dict
     seconds: float
+    groups_seconds: float
 
 
 def _key_parts(key) -> tuple:
@@ -247,18 +271,25 @@ _WORKER_SAMPLERS: dict = {}
 
 
 def _sample_gp(job: _GPJob, samplers: dict | None = None) -> _GPResult:
-    """Sample one GP with a sampler from ``samplers`` (default: this worker's)."""
+    """Sample one GP with a sampler from ``samplers`` (default: this worker's), then compute the
+    rest of its groups (:func:`crowdgp.inference.posterior_groups.gp_groups`)."""
     t0 = time.perf_counter()
     samplers = _WORKER_SAMPLERS if samplers is None else samplers
     raw, typed = job.key
     key = jax.random.wrap_key_data(jnp.asarray(raw)) if typed else jnp.asarray(raw)
-    one = jax.tree.map(jnp.asarray, job.data)
-    cache_key = (one.inputs.shape, tuple(sorted(job.settings.items())), job.progress)
+    one = job.data._replace(data=jax.tree.map(jnp.asarray, job.data.data),
+                            layout=jax.tree.map(jnp.asarray, job.data.layout),
+                            velocity=jnp.asarray(job.data.velocity))
+    cache_key = (one.data.inputs.shape, one.velocity.shape, tuple(sorted(job.settings.items())), job.progress)
     if cache_key not in samplers:
         samplers[cache_key] = make_mcmc(**job.settings, progress=job.progress)
     mcmc = run_one(samplers[cache_key], one, key)
     p, s = _to_tree(mcmc, job.g, job.a, job.num_cells)
-    return _GPResult(job.g, job.a, p, s, time.perf_counter() - t0)
+    t1 = time.perf_counter()
+    groups = gp_groups(jax.random.fold_in(key, 1), mcmc.get_samples(group_by_chain=True), one,
+                       mean_function=job.settings["mean_function"], jitter=job.settings["jitter"],
+                       num_prior_draws=job.num_prior_draws)
+    return _GPResult(job.g, job.a, p, s, groups, t1 - t0, time.perf_counter() - t1)
 
 
 def _init_worker(cache_dir: str | None, single_thread: bool = False) -> None:
@@ -272,7 +303,7 @@ def _init_worker(cache_dir: str | None, single_thread: bool = False) -> None:
 def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, num_warmup: int = 1000,
              num_samples: int = 1000, target_accept: float = 0.8, max_tree_depth: int = 10,
              chain_method: str = "sequential", progress: bool = False, trim: bool = True,
-             workers: int = 1) -> NutsFit:
+             workers: int = 1, num_prior_draws: int | None = None) -> NutsFit:
     """Sample the hyperparameter posterior of every GP with NUTS (weak priors).
 
     Args:
@@ -293,6 +324,8 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             tracing is not thread-safe. Each worker compiles its own samplers (JAX's persistent
             compilation cache, when this process has one, is shared with them). A GP's draws
             depend on its own key only, not on ``workers`` or the order (tested).
+        num_prior_draws: draws of the ``prior`` and ``prior_predictive`` groups (default
+            ``num_samples``).
     """
     if chain_method not in CHAIN_METHODS:
         raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
@@ -301,7 +334,8 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             raise ValueError(f"{name} must be a {'non-negative' if name == 'num_warmup' else 'positive'} integer, got {value}")
     if not 0.0 < target_accept < 1.0:
         raise ValueError(f"target_accept must be in (0, 1), got {target_accept}")
-    data = collapse_goal_data(goal_data)
+    data, layout, velocity = goal_pairs(goal_data)
+    pedestrians = [np.unique(p.ped_ids) for p in goal_data.pairs]
     g_n, _, _, num_cells = data.inputs.shape
     seconds = np.zeros((g_n, 2))
     posts, stats = [], []
@@ -312,8 +346,10 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     settings = dict(mean_function=config.mean_function, jitter=config.jitter, num_chains=num_chains,
                     num_warmup=num_warmup, num_samples=num_samples, target_accept=target_accept,
                     max_tree_depth=max_tree_depth, chain_method=chain_method)
-    jobs = [_GPJob(g, a, jax.tree.map(np.asarray, trim_one(data, g, a, trim)), _key_parts(jax.random.fold_in(key, 2 * g + a)),
-                   num_cells, settings, progress and workers <= 1) for g, a in order]
+    prior_n = num_samples if num_prior_draws is None else int(num_prior_draws)
+    jobs = [_GPJob(g, a, jax.tree.map(np.asarray, gp_data(data, layout, velocity, pedestrians[g], g, a, trim)),
+                   _key_parts(jax.random.fold_in(key, 2 * g + a)), num_cells, settings, prior_n,
+                   progress and workers <= 1) for g, a in order]
     done = {}
 
     def record(res):
@@ -346,11 +382,19 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     const = _train_dataset(data)
     const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
     const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
-    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const})
+    groups = assemble_groups(done, goal_data, g_n)
+    const = xr.merge([const, groups.pop("constant_data")])
+    children = {gp_name(g, a): xr.DataTree.from_dict(gp_tree(done[(g, a)], config.mean_function))
+                for g in range(g_n) for a in range(2)}
+    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const,
+                                  **groups})
+    for name, child in children.items():
+        tree[name] = child
     wall = time.perf_counter() - t_all
     tree.attrs.update(
         inference="NUTS (numpyro), one sampler per GP", mean_function=config.mean_function, prior="weak",
         wall_seconds=wall, gp_seconds=np.ravel(seconds),  # (goal, axis) row-major, compilation included
+        groups_seconds=np.ravel([[done[(g, a)].groups_seconds for a in range(2)] for g in range(g_n)]),
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
         workers=workers,

@@ -8,7 +8,12 @@ The file is the ArviZ 1.x ``DataTree`` of :func:`crowdgp.inference.nuts_fit.fit_
 - ``sample_stats``: NUTS statistics per GP (chain, draw, goal, axis);
 - ``constant_data``: the collapsed training data (goal, axis, distinct[, cell]) and the goal
   positions, so that "own+train" conditioning needs no refit and no scene (we store rather than
-  refit: 0.2 MB, and a reloaded posterior is then usable on its own).
+  refit: 0.2 MB, and a reloaded posterior is then usable on its own);
+- ``log_likelihood`` (per training pedestrian), ``log_prior``, ``prior``, ``observed_data`` and a
+  complete child tree per GP (:mod:`crowdgp.inference.nuts_fit`), for ArviZ's workflow
+  (``loo``, ``compare``, ``psense``, ``plot_energy`` on a child). With the predictive groups the
+  file grows with draws x pairs (ETH, 4 x 1000 draws: about 45 MB), so report folders record its
+  SHA-256 and do not commit it.
 
 Root attributes carry the config (JSON), the data SHA-256, the code version, package versions,
 the file format version and a SHA-256 over the posterior and constant-data arrays, so a truncated,

@@ -82,12 +82,57 @@ class Collapsed(NamedTuple):
     mask: Array
 
 
+class PairLayout(NamedTuple):
+    """Where the raw training pairs of one GP sit in its collapsed data (padded to a fixed size).
+
+    Attributes:
+        index: ``(n,)`` int, the distinct input of each pair (a row of :attr:`Collapsed.inputs`;
+            0 on padding).
+        group: ``(n,)`` int, the pedestrian of each pair, ``0..P-1`` within the GP (-1 on padding).
+        mask: ``(n,)`` bool, real pairs.
+    """
+
+    index: Array
+    group: Array
+    mask: Array
+
+
 def collapse(inputs: NDArray, targets: NDArray, size: int | None = None) -> Collapsed:
     """Group identical rows of ``inputs`` ``(n, D)``; targets ``(n,)``; pad to ``size`` rows."""
     inputs = np.asarray(inputs, dtype=np.float64)
     targets = np.asarray(targets, dtype=np.float64)
     if inputs.ndim != 2 or targets.shape != (inputs.shape[0],):
         raise ValueError(f"expected inputs (n, D) and targets (n,), got {inputs.shape}, {targets.shape}")
+    return _collapse(inputs, targets, size)[0]
+
+
+def collapse_pairs(inputs: NDArray, targets: NDArray, groups: NDArray, size: int | None = None,
+                   num_pairs: int | None = None) -> tuple[Collapsed, PairLayout, Array]:
+    """:func:`collapse` plus the raw pairs: ``groups (n,)`` labels each pair's pedestrian (any
+    integers; renumbered ``0..P-1`` in sorted order). Returns ``(collapsed, layout, values)`` with
+    ``values (num_pairs,)`` the targets padded with 0 to ``num_pairs`` (default ``n``)."""
+    inputs = np.asarray(inputs, dtype=np.float64)
+    targets = np.asarray(targets, dtype=np.float64)
+    groups = np.asarray(groups)
+    n = inputs.shape[0] if inputs.ndim == 2 else -1
+    if inputs.ndim != 2 or targets.shape != (n,) or groups.shape != (n,):
+        raise ValueError(f"expected inputs (n, D), targets (n,) and groups (n,), got {inputs.shape}, "
+                         f"{targets.shape}, {groups.shape}")
+    num_pairs = n if num_pairs is None else num_pairs
+    if num_pairs < n:
+        raise ValueError(f"pad size {num_pairs} is smaller than the {n} pairs")
+    data, inverse = _collapse(inputs, targets, size)
+    group = np.unique(groups, return_inverse=True)[1].reshape(-1)
+    pad = num_pairs - n
+    layout = PairLayout(
+        index=jnp.asarray(np.concatenate([inverse, np.zeros(pad, np.int64)])),
+        group=jnp.asarray(np.concatenate([group, np.full(pad, -1, np.int64)])),
+        mask=jnp.asarray(np.concatenate([np.ones(n, bool), np.zeros(pad, bool)])),
+    )
+    return data, layout, jnp.asarray(np.concatenate([targets, np.zeros(pad)]))
+
+
+def _collapse(inputs: NDArray, targets: NDArray, size: int | None) -> tuple[Collapsed, NDArray]:
     uniq, inverse, counts = np.unique(inputs, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
     sums = np.bincount(inverse, weights=targets, minlength=len(uniq))
@@ -108,7 +153,38 @@ def collapse(inputs: NDArray, targets: NDArray, size: int | None = None) -> Coll
         counts=jnp.asarray(p(counts.astype(np.float64))),
         within_ss=jnp.asarray(p(ss)),
         mask=jnp.asarray(p(np.ones(u, bool), False)),
-    )
+    ), inverse
+
+
+def collapse_values(data: Collapsed, layout: PairLayout, values: ArrayLike) -> Collapsed:
+    """``data`` with its targets replaced by the raw ``values (n,)`` of the pairs in ``layout``:
+    the per-input means and within-input sums of squares recomputed (one GP; ``vmap`` for more).
+    The inputs, counts and mask are the layout's, so they stay."""
+    values = jnp.where(layout.mask, jnp.asarray(values), 0.0)
+    size = data.mean.shape[-1]
+    sums = jax.ops.segment_sum(values, layout.index, num_segments=size)
+    mean = jnp.where(data.mask, sums / jnp.where(data.mask, data.counts, 1.0), 0.0)
+    dev = jnp.where(layout.mask, values - mean[layout.index], 0.0)
+    ss = jax.ops.segment_sum(dev**2, layout.index, num_segments=size)
+    return data._replace(mean=mean, within_ss=ss)
+
+
+def sample_pairs(key: Array, hyper: Hyper, data: Collapsed, layout: PairLayout, jitter: float) -> Array:
+    """One draw of the raw targets ``(n,)`` from eq. 4, ``y ~ N(m, K + (sigma_n^2 + jitter) I)``
+    (0 on padding), exactly and without factorising the raw ``n x n`` covariance.
+
+    With ``y_ki = f(u_k) + e_ki``, the per-input means ``ybar_k = f(u_k) + ebar_k`` are
+    ``N(m, K_uu + s^2 diag(1/n_k))`` and the deviations ``e_ki - ebar_k`` are independent of them,
+    so ``y_ki = ybar_k + e_ki - ebar_k`` with fresh ``e ~ N(0, s^2)``, ``s^2 = sigma_n^2 + jitter``.
+    """
+    k_mean, k_dev = jax.random.split(key)
+    s2 = hyper.sigma_n**2 + jitter
+    n = jnp.where(data.mask, data.counts, 1.0)
+    cov = masked_cov(hyper, data.inputs, s2 / n - jitter, data.mask, jitter)
+    ybar = hyper.mean + jnp.linalg.cholesky(cov) @ jax.random.normal(k_mean, data.mean.shape, cov.dtype)
+    e = jnp.where(layout.mask, jnp.sqrt(s2) * jax.random.normal(k_dev, layout.mask.shape, cov.dtype), 0.0)
+    ebar = jax.ops.segment_sum(e, layout.index, num_segments=data.mean.shape[-1]) / n
+    return jnp.where(layout.mask, ybar[layout.index] + e - ebar[layout.index], 0.0)
 
 
 def masked_cov(hyper: Hyper, x: Array, noise_var: Array, mask: Array, jitter: float) -> Array:

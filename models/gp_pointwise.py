@@ -23,6 +23,10 @@ non-factorized normal and Student-t models"):
 Padded rows (``group = -1``) belong to no group; the covariances here treat them as independent
 unit-variance entries (:func:`crowdgp.models.gp.masked_cov`), so they change no term.
 
+:func:`collapsed_group_terms` computes the leave-one-group-out terms (and the per-pair ones)
+through the collapsed distinct inputs by Woodbury, the form used on posteriors: one ``U x U``
+Cholesky per draw instead of ``n x n`` (ETH, goal 0: 132 distinct grids for some 500 pairs).
+
 Shapes: ``y, mean (n,)``, ``cov (n, n)``, ``groups (n,)`` ints in ``[0, num_groups)`` or -1;
 results ``(num_groups,)`` in nats (0 for a group without rows). Velocities in px/step.
 """
@@ -33,9 +37,11 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
-from crowdgp.models.gp import LOG_2PI, Hyper, masked_cov
+from crowdgp.models.gp import LOG_2PI, Collapsed, Hyper, PairLayout, masked_cov
+from crowdgp.models.kernels import se_ard_matrix
 
 Array = jax.Array
 
@@ -85,3 +91,68 @@ def gp_group_terms(hyper: Hyper, x: ArrayLike, y: ArrayLike, groups: ArrayLike, 
     y = jnp.where(mask, y, 0.0)
     return (group_loo_log_density(y, mean, cov, groups, num_groups),
             group_sequential_log_density(y, mean, cov, groups, num_groups))
+
+
+def group_rows(groups: ArrayLike, num_groups: int | None = None) -> np.ndarray:
+    """The rows of every group, ``(num_groups, P)`` ints padded with -1 (``P`` the largest group;
+    NumPy, static shapes for :func:`collapsed_group_terms`). ``groups (n,)``: -1 on padding."""
+    groups = np.asarray(groups)
+    num_groups = int(groups.max()) + 1 if num_groups is None else int(num_groups)
+    members = [np.flatnonzero(groups == k) for k in range(num_groups)]
+    width = max([1] + [len(m) for m in members])
+    out = np.full((num_groups, width), -1, np.int64)
+    for k, m in enumerate(members):
+        out[k, : len(m)] = m
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("jitter",))
+def collapsed_group_terms(hyper: Hyper, data: Collapsed, layout: PairLayout, values: ArrayLike,
+                          rows: ArrayLike, jitter: float) -> tuple[Array, Array]:
+    """Leave-one-out terms of one GP on its raw pairs, computed through the collapsed inputs.
+
+    The raw covariance is ``Sigma = Z K Z' + s^2 I`` (``Z (n, U)`` maps pairs to distinct grids,
+    ``s^2 = sigma_n^2 + jitter``), so by Woodbury its precision is
+    ``Q = I / s^2 - Z W Z' / s^4`` with ``W = (K^-1 + C / s^2)^-1 = K - K C^1/2 M^-1 C^1/2 K``,
+    ``C = Z'Z = diag(n_k)`` and ``M = s^2 I + C^1/2 K C^1/2`` (no inverse of ``K``). One ``U x U``
+    Cholesky, then the blocks ``Q_SS`` of :func:`group_loo_log_density` from rows of ``W``; the
+    same numbers as the dense form at a fraction of its ``n^3`` cost.
+
+    Args:
+        hyper: one GP's hyperparameters. data: its collapsed grids (inputs, counts, mask).
+        layout: its raw pairs. values: ``(n,)`` raw velocities, px/step.
+        rows: ``(num_groups, P)`` rows of each group, -1 padded (:func:`group_rows`).
+
+    Returns:
+        ``(groups, pairs)``: ``log p(y_S | y_-S, theta)`` per group ``(num_groups,)`` (0 for an
+        empty group) and ``log p(y_j | y_-j, theta)`` per pair ``(n,)`` (0 on padding), nats.
+    """
+    s2 = hyper.sigma_n**2 + jitter
+    counts = jnp.where(data.mask, data.counts, 0.0)
+    root = jnp.sqrt(counts)
+    mm = data.mask[:, None] & data.mask[None, :]
+    k = jnp.where(mm, se_ard_matrix(data.inputs, data.inputs, hyper.sigma_f, hyper.lengthscale), 0.0)
+    b = root[:, None] * k
+    m = s2 * jnp.eye(k.shape[0], dtype=k.dtype) + b * root[None, :]
+    v = jax.scipy.linalg.solve_triangular(jnp.linalg.cholesky(m), b, lower=True)
+    w = k - v.T @ v
+    resid = jnp.where(layout.mask, jnp.asarray(values) - hyper.mean, 0.0)
+    t = jax.ops.segment_sum(resid, layout.index, num_segments=k.shape[0])
+    g = jnp.where(layout.mask, resid / s2 - (w @ t)[layout.index] / s2**2, 0.0)
+
+    q_diag = 1.0 / s2 - w[layout.index, layout.index] / s2**2
+    q_diag = jnp.where(layout.mask, q_diag, 1.0)
+    pairs = jnp.where(layout.mask, -0.5 * g**2 / q_diag + 0.5 * jnp.log(q_diag) - 0.5 * LOG_2PI, 0.0)
+
+    def one(r):
+        ok = r >= 0
+        idx = layout.index[jnp.where(ok, r, 0)]
+        both = ok[:, None] & ok[None, :]
+        eye = jnp.eye(r.shape[0], dtype=k.dtype)
+        block = jnp.where(both, eye / s2 - w[idx][:, idx] / s2**2, 0.0) + jnp.diag(jnp.where(ok, 0.0, 1.0))
+        c = jnp.linalg.cholesky(block)
+        gs = jnp.where(ok, g[jnp.where(ok, r, 0)], 0.0)
+        x = jax.scipy.linalg.cho_solve((c, True), gs)
+        return -0.5 * gs @ x + jnp.sum(jnp.log(jnp.diagonal(c))) - 0.5 * jnp.sum(ok) * LOG_2PI
+
+    return jax.vmap(one)(jnp.asarray(rows)), pairs

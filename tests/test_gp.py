@@ -22,6 +22,7 @@ from crowdgp.inference.map_fit import (
     _optimise,
     _starts,
     collapse_goal_data,
+    goal_pairs,
     fit_map,
     fit_one,
     log_marginal,
@@ -319,10 +320,30 @@ def _random_sites(rng, num_goals, num_cells, mean_function):
     return sites
 
 
-def model_log_density(data, sites, **kwargs) -> float:
+def model_log_density(goal_data, sites, **kwargs) -> float:
+    """The NumPyro model's log joint density with the raw training velocities observed."""
     params = {k: jnp.asarray(v) for k, v in sites.items()}
-    logp, _ = log_density(interaction_model, (data,), kwargs, params)
+    logp, _ = log_density(interaction_model, goal_pairs(goal_data), kwargs, params)
     return float(logp)
+
+
+@pytest.mark.parametrize("mean_function", ["zero", "constant", "fixed"])
+@pytest.mark.parametrize("prior", ["flat", "weak"])
+def test_collapsed_log_joint_is_the_model_density(small_goal_data, mean_function, prior):
+    """The MAP objective (collapsed sufficient statistics) equals the model's density of the raw
+    velocities, and that density reads its value: other velocities, another density."""
+    from crowdgp.models.interaction import collapsed_log_joint
+
+    data, layout, velocity = goal_pairs(small_goal_data)
+    sites = _random_sites(np.random.default_rng(5), 3, data.inputs.shape[-1], mean_function)
+    kw = {"mean_function": mean_function, "prior": prior, "jitter": JITTER}
+    model = model_log_density(small_goal_data, sites, **kw)
+    params = {k: jnp.asarray(v) for k, v in sites.items()}
+    assert float(collapsed_log_joint(params, data, **kw)) == pytest.approx(model, rel=1e-12)
+    moved, _ = log_density(interaction_model, (data, layout, velocity + 3.0), kw, params)
+    zero, _ = log_density(interaction_model, (data, layout, jnp.zeros_like(velocity)), kw, params)
+    assert float(moved) != pytest.approx(model, rel=1e-6)
+    assert float(zero) != pytest.approx(model, rel=1e-6)
 
 
 @pytest.mark.parametrize("mean_function", ["zero", "constant"])
@@ -332,7 +353,7 @@ def test_log_density_flat_is_sum_of_marginals(small_goal_data, mean_function):
     num_goals, num_cells = data.inputs.shape[0], data.inputs.shape[-1]
     sites = _random_sites(np.random.default_rng(7), num_goals, num_cells, mean_function)
     mean = sites.get("mean", np.zeros((num_goals, 2)))
-    logp = model_log_density(data, sites, mean_function=mean_function, prior="flat", jitter=JITTER)
+    logp = model_log_density(small_goal_data, sites, mean_function=mean_function, prior="flat", jitter=JITTER)
     h = Hyper(*(jnp.asarray(a) for a in (sites["sigma_f"], sites["lengthscale"], sites["sigma_n"],
                                           mean)))
     assert logp == pytest.approx(float(np.sum(log_marginal(h, data, JITTER))), rel=1e-12)
@@ -352,8 +373,8 @@ def test_log_density_weak_adds_documented_priors(small_goal_data, mean_function)
     num_goals, num_cells = data.inputs.shape[0], data.inputs.shape[-1]
     sites = _random_sites(np.random.default_rng(8), num_goals, num_cells, mean_function)
     kw = {"mean_function": mean_function, "jitter": JITTER}
-    flat = model_log_density(data, sites, prior="flat", **kw)
-    weak = model_log_density(data, sites, prior="weak", **kw)
+    flat = model_log_density(small_goal_data, sites, prior="flat", **kw)
+    weak = model_log_density(small_goal_data, sites, prior="weak", **kw)
 
     def lognormal(name, value):  # LogNormal(log loc, scale) is scipy's lognorm(s=scale, scale=loc)
         return scipy.stats.lognorm(s=PRIOR_SCALE[name], scale=PRIOR_LOC[name]).logpdf(value).sum()
@@ -372,7 +393,7 @@ def test_model_rejects_unknown_mean_function(small_goal_data):
     data = collapse_goal_data(small_goal_data)
     sites = _random_sites(np.random.default_rng(9), 3, 4, "zero")
     with pytest.raises(ValueError, match="mean_function"):
-        model_log_density(data, sites, mean_function="linear", prior="flat")
+        model_log_density(small_goal_data, sites, mean_function="linear", prior="flat")
 
 
 # --------------------------------------------------------------------------- type-II ML fit

@@ -107,3 +107,41 @@ def test_independent_groups_reduce_to_their_marginals():
     expect = [stats.multivariate_normal(m[groups == k], covs[k]).logpdf(y[groups == k]) for k in range(3)]
     np.testing.assert_allclose(group_loo_log_density(y, m, cov, groups, 3), expect, rtol=1e-10)
     np.testing.assert_allclose(group_sequential_log_density(y, m, cov, groups, 3), expect, rtol=1e-10)
+
+
+def _collapsed_problem(seed: int, pad_pairs: int = 0, pad_inputs: int = 0):
+    """Repeated grids (counts 0..1 in 3 cells: at most 8 distinct), 6 pedestrians."""
+    from crowdgp.models.gp import collapse_pairs
+
+    hyper, _, _, groups = _problem(seed, dim=3)
+    rng = np.random.default_rng(seed + 100)
+    x = rng.integers(0, 2, size=(len(groups), 3)).astype(np.float64)
+    y = 1.0 + x.sum(1) + rng.normal(scale=0.5, size=len(groups))
+    data, layout, values = collapse_pairs(x, y, groups, size=len(np.unique(x, axis=0)) + pad_inputs,
+                                          num_pairs=len(y) + pad_pairs)
+    return hyper, x, y, groups, data, layout, values
+
+
+@pytest.mark.parametrize("seed,pad_pairs,pad_inputs", [(0, 0, 0), (1, 4, 3), (2, 1, 0)])
+def test_collapsed_terms_equal_the_dense_form_and_reconditioning(seed, pad_pairs, pad_inputs):
+    """The Woodbury form on collapsed inputs: per pedestrian as scikit-learn's reconditioning
+    without that pedestrian, per pair as the dense leave-one-out with singleton groups."""
+    from crowdgp.models.gp import masked_cov
+    from crowdgp.models.gp_pointwise import collapsed_group_terms, group_rows
+
+    hyper, x, y, groups, data, layout, values = _collapsed_problem(seed, pad_pairs, pad_inputs)
+    rows = group_rows(np.asarray(layout.group), 6)
+    per_ped, per_pair = collapsed_group_terms(hyper, data, layout, values, rows, JITTER)
+    np.testing.assert_allclose(np.asarray(per_ped), _sklearn_loo(hyper, x, y, groups), rtol=1e-8, atol=1e-8)
+    n = len(y)
+    cov = masked_cov(hyper, jnp.asarray(x), jnp.full(n, float(hyper.sigma_n) ** 2), jnp.ones(n, bool), JITTER)
+    dense = group_loo_log_density(jnp.asarray(y), jnp.full(n, float(hyper.mean)), cov, jnp.arange(n), n)
+    np.testing.assert_allclose(np.asarray(per_pair)[:n], np.asarray(dense), rtol=1e-9, atol=1e-9)
+    assert np.all(np.asarray(per_pair)[n:] == 0.0)
+
+
+def test_group_rows_lists_each_groups_rows():
+    from crowdgp.models.gp_pointwise import group_rows
+
+    rows = group_rows(np.array([1, 0, 1, -1, 2, 1]), 4)
+    np.testing.assert_array_equal(rows, [[1, -1, -1], [0, 2, 5], [4, -1, -1], [-1, -1, -1]])

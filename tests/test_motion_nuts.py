@@ -167,6 +167,25 @@ def test_nuts_posterior_tree(posterior):
     assert np.unique(post["sigma_r"].values[..., 0]).size > 10
 
 
+def test_pedestrian_log_likelihood_is_untempered_and_loo_runs(posterior, windows):
+    """Per pedestrian, the sum of its windows' composite terms at the draw, without the power."""
+    import arviz_stats
+
+    from crowdgp.models.motion_gp.prior import window_log_likelihood
+
+    ll = posterior.tree["log_likelihood"]
+    peds = np.unique(windows.ped_ids)
+    assert ll["y"].dims == ("chain", "draw", "pedestrian") and list(ll["pedestrian"].values) == list(peds)
+    assert ll.attrs["likelihood_scale"] == pytest.approx(posterior.adjustment.weight)
+    params = jax.tree.map(lambda a: a[33], rmn.posterior_draws(posterior.tree))  # chain 1, draw 3
+    data = tuple(jnp.asarray(a) for a in windows[:5])
+    each = np.asarray(jax.vmap(lambda *w: window_log_likelihood(params, *w))(*data))
+    first = windows.ped_ids == peds[0]
+    assert float(ll["y"].isel(chain=1, draw=3, pedestrian=0)) == pytest.approx(float(each[first].sum()), rel=1e-10)
+    loo = arviz_stats.loo(posterior.tree)
+    assert loo.n_data_points == len(peds) and np.isfinite(loo.elpd)
+
+
 def test_posterior_draws_are_evenly_spaced(posterior):
     draws = rmn.posterior_draws(posterior.tree, 7)
     assert draws.phi.shape == (7, 2) and draws.pool.shape == (7,) and draws.kappa_r.shape == (7, 2)

@@ -136,14 +136,16 @@ def test_posterior_file_round_trip(synthetic, tmp_path):
 def test_prior_check_shapes_and_figure(synthetic, tmp_path):
     from crowdgp.analysis.prior_check import plot_prior_check, prior_predictive
 
+    from crowdgp.inference.map_fit import goal_pairs
+
     gd, _ = synthetic
-    data = collapse_goal_data(gd)
-    check = prior_predictive(data, jax.random.key(3), num_samples=50)
-    assert check.simulated.shape == (50, 1, 2, 25)
+    data, layout, velocity = goal_pairs(gd)
+    check = prior_predictive(data, layout, velocity, jax.random.key(3), num_samples=50)
+    assert check.simulated.shape == (50, 1, 2, 300)
     assert np.all(np.isfinite(check.simulated))
     assert np.all((check.beyond >= 0) & (check.beyond <= 1))
     # the weak priors are wider than these data: their predictive spread exceeds the observed one
-    assert check.simulated.std() > np.asarray(data.mean).std()
+    assert check.simulated.std() > np.asarray(velocity).std()
     assert plot_prior_check(check, tmp_path / "prior.png").stat().st_size > 0
 
 
@@ -229,28 +231,32 @@ def test_each_sample_uses_its_own_draw(eth_scene, eth_point_fit):
 
 def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
     """``crowdgp fit --inference nuts`` with tiny counts: the posterior file loads back, the
-    diagnostics report renders and says, in words, what 20 draws of one chain cannot show."""
+    diagnostics report renders and says, in words, what 30 draws of one chain cannot show."""
     from crowdgp.cli import main
     from crowdgp.inference.posterior_file import load_posterior
 
     out = tmp_path / "posterior.nc"
     rc = main(["fit", "--inference", "nuts", "--data", str(eth_dir), "--out", str(out), "--reports",
-               str(tmp_path), "--quick", "--chains", "1", "--warmup", "20", "--draws", "20", "--no-progress",
+               str(tmp_path), "--quick", "--chains", "1", "--warmup", "20", "--draws", "30", "--no-progress",
                "--jobs", "1"])  # worker processes: test_draws_do_not_depend_on_worker_processes
     printed = capsys.readouterr().out
     assert rc == 0 and "posterior written to" in printed and "WARNING" in printed
     loaded = load_posterior(out)
     post = loaded.tree["posterior"]
     assert post.sizes["goal"] == 4 and post.sizes["cell"] == 16 and post.sizes["chain"] == 1
-    assert post.sizes["draw"] == 20 and loaded.config.nuts_draws == 20
+    assert post.sizes["draw"] == 30 and loaded.config.nuts_draws == 30
     assert np.all(np.isfinite(post["sigma_n"].values)) and np.all(post["sigma_n"].values > 0)
     assert float(loaded.tree.attrs["wall_seconds"]) > 0
     text = (tmp_path / "diagnostics" / "diagnostics.md").read_text()
     assert "| parameter |" in text and "r_hat" in text and "WARNING" in text
     assert "ess bulk is below 400" in text and "only one chain" in text
-    for name in ("trace_scalars.png", "trace_sigma_n.png", "prior_check.png"):
+    for name in ("trace_scalars.png", "trace_sigma_n.png", "prior_check.png", "loo.md", "psense.md"):
         f = tmp_path / "diagnostics" / name
         assert f.is_file() and f.stat().st_size > 0, name
+    # PSIS-LOO over the 50 training pedestrians, every GP's tree too (8 + 1 rows)
+    rows = (tmp_path / "diagnostics" / "loo.csv").read_text().splitlines()
+    assert len(rows) == 1 + 9 and rows[1].startswith("all GPs,") and rows[1].split(",")[4] == "50"
+    assert set(loaded.tree.children) >= {"log_likelihood", "log_prior", "prior", "observed_data", "gp_3_y"}
     # the median fit is usable as a MAP-shaped model
     assert median_fit(loaded.tree).hyper.lengthscale.shape == (4, 2, 16)
 

@@ -60,12 +60,12 @@ def test_hyperparameter_sites_match_the_fitted_model():
     lp_traj, tr = log_density(lambda: __import__("crowdgp.models.interaction", fromlist=["x"]).sample_hyper(4, 16), (), {}, params)
     names = {k for k, v in tr.items() if v["type"] == "sample"}
     assert names == {"sigma_f", "lengthscale", "sigma_n", "mean"}
-    from crowdgp.models.gp import collapse
+    from crowdgp.models.gp import collapse_pairs
 
     rng = np.random.default_rng(1)
     x = rng.integers(0, 2, (30, 16)).astype(float)
-    data = collapse(x, rng.normal(size=30))
-    batched = jax.tree.map(lambda a: jnp.broadcast_to(a, (4, 2) + a.shape), data)
-    lp_model, tr2 = log_density(interaction_model, (batched,), {"prior": "weak"}, params)
+    pairs = collapse_pairs(x, rng.normal(size=30), np.arange(30) // 5)
+    batched = jax.tree.map(lambda a: jnp.broadcast_to(a, (4, 2) + a.shape), pairs)
+    lp_model, tr2 = log_density(interaction_model, batched, {"prior": "weak"}, params)
     lik = tr2["velocity"]["fn"].log_prob(tr2["velocity"]["value"]).sum()
     np.testing.assert_allclose(float(lp_model - lik), float(lp_traj), rtol=1e-10)

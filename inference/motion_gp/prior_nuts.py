@@ -38,7 +38,8 @@ Sampling (:func:`fit_motion_nuts`): NumPyro ``NUTS`` with a dense mass matrix, c
 the MAP plus a draw from twice the Laplace covariance of the adjusted posterior (overdispersed
 starts, so that R-hat can see a chain that stays elsewhere), ``chain_method="sequential"``. The
 result is an ArviZ ``DataTree`` (``posterior`` with dim ``axis`` = along, lateral; ``sample_stats``;
-the adjustment in ``constant_data``), saved to netCDF by :func:`save_motion_posterior`.
+``log_likelihood``, per training pedestrian, untempered, :func:`pedestrian_log_likelihood`; the
+adjustment in ``constant_data``), saved to netCDF by :func:`save_motion_posterior`.
 
 The lateral axis of the MAP fit has a second mode (white velocity jitter with no observation noise,
 :data:`crowdgp.inference.motion_gp.prior_fit.STARTS`); the chains start in the best mode, and
@@ -293,6 +294,8 @@ def fit_motion_nuts(windows: MotionWindows, fit: MotionFit, *, key, flags: Motio
     mcmc.run(key_run, *data, extra_fields=EXTRA_FIELDS,
              init_params=init_params if num_chains > 1 else {k: v[0] for k, v in init_params.items()})
     tree = _to_tree(mcmc, adj, w)
+    tree["log_likelihood"] = xr.DataTree(pedestrian_log_likelihood(tree, windows, adjustment=adjustment,
+                                                                   likelihood_scale=w))
     seconds = time.perf_counter() - t0
     tree.attrs.update(
         inference=f"NUTS (numpyro), {adjustment}-adjusted composite likelihood (Ribatet et al. 2012)",
@@ -334,6 +337,36 @@ def _to_tree(mcmc, adj: CompositeAdjustment, weight: float) -> xr.DataTree:
     out = {"posterior": tree["posterior"].to_dataset(), "sample_stats": tree["sample_stats"].to_dataset(),
            "constant_data": const}
     return xr.DataTree.from_dict(out)
+
+
+def pedestrian_log_likelihood(tree: xr.DataTree, windows: MotionWindows, *, adjustment: str,
+                              likelihood_scale: float) -> xr.Dataset:
+    """The ``log_likelihood`` group: ``y (chain, draw, pedestrian)``, each training pedestrian's
+    composite log-likelihood (the sum of its windows' :func:`window_log_likelihood`) at every
+    draw, **untempered** and at the draw's own parameters.
+
+    The sampled target is ``prior x L_c^w`` (or the curvature-adjusted ``L_c``); the attributes
+    ``likelihood_scale`` (``w``) and ``adjustment`` say which. PSIS-LOO on these terms treats the
+    adjusted composite posterior as an approximate posterior and each pedestrian's composite
+    term as its likelihood: it ranks fits by leave-one-pedestrian-out composite predictive
+    density, which is not the log predictive density of the pedestrian's track (the windows
+    overlap), and Pareto k reads as usual (how far the adjusted posterior moves without them).
+    """
+    draws = posterior_draws(tree)
+    data = tuple(jnp.asarray(a) for a in windows[:5])
+    peds, inverse = np.unique(np.asarray(windows.ped_ids), return_inverse=True)
+    inverse = jnp.asarray(inverse.reshape(-1))
+
+    def one(params):
+        ll = jax.vmap(lambda *w: window_log_likelihood(params, *w))(*data)
+        return jax.ops.segment_sum(ll, inverse, num_segments=len(peds))
+
+    terms = np.asarray(jax.lax.map(one, draws, batch_size=16))
+    post = tree["posterior"]
+    terms = terms.reshape(post.sizes["chain"], post.sizes["draw"], len(peds))
+    return xr.Dataset({"y": (("chain", "draw", "pedestrian"), terms)}, coords={"pedestrian": peds},
+                      attrs={"likelihood_scale": float(likelihood_scale), "adjustment": adjustment,
+                             "tempered": "no: multiply by likelihood_scale for the sampled target's terms"})
 
 
 def posterior_draws(tree: xr.DataTree, num_draws: int | None = None) -> MotionParams:

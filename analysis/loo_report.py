@@ -1,0 +1,131 @@
+"""PSIS-LOO and prior sensitivity of a NUTS posterior of the paper's GPs (ArviZ 1.x, arviz-stats).
+
+Everything is computed by ArviZ on the tree of :mod:`crowdgp.inference.nuts_fit`:
+
+- ``loo.csv`` / ``loo.md``: ``arviz_stats.loo`` on the whole model (the root's stacked
+  ``log_likelihood``, one term per training pedestrian) and on every GP's own tree: ELPD, its
+  standard error, ``p_loo``, the number of pedestrians, the largest Pareto k and how many exceed
+  ArviZ's threshold (``good_k``, which depends on the number of draws); the pedestrians with the
+  largest k;
+- ``psense.csv`` / ``psense.md``: ``arviz_stats.psense_summary`` on the whole model (power-scaling
+  sensitivity of each parameter to the weak prior and to the likelihood; Kallioinen et al. 2023).
+
+The pointwise unit and what PSIS-LOO estimates with it are in ``docs/workflow.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from crowdgp.atomic import write_text
+
+COLUMNS = ("tree", "elpd", "se", "p_loo", "pedestrians", "max_k", "k_above_good", "good_k")
+
+
+def _row(name: str, loo) -> dict:
+    k = np.asarray(loo.pareto_k.values if hasattr(loo.pareto_k, "values") else loo.pareto_k).reshape(-1)
+    good = float(getattr(loo, "good_k", 0.7))
+    return {"tree": name, "elpd": float(loo.elpd), "se": float(loo.se), "p_loo": float(loo.p),
+            "pedestrians": int(loo.n_data_points), "max_k": float(np.max(k)),
+            "k_above_good": int(np.sum(k > good)), "good_k": good}
+
+
+def loo_rows(tree: xr.DataTree) -> tuple[list[dict], object]:
+    """One row for the whole model and one per GP child tree (``gp_*``); and the whole model's
+    ``ELPDData`` (pointwise values included)."""
+    import warnings
+
+    import arviz_stats
+
+    def one(name, data):
+        try:
+            with warnings.catch_warnings():  # the Pareto k are reported in the table
+                warnings.simplefilter("ignore", UserWarning)
+                loo = arviz_stats.loo(data, pointwise=True)
+        except ValueError:  # too few draws for Pareto smoothing
+            return {c: (name if c == "tree" else np.nan) for c in COLUMNS}, None
+        return _row(name, loo), loo
+
+    rows, whole = [], None
+    for name, data in [("all GPs", tree)] + [(n, tree[n]) for n in sorted(tree.children) if n.startswith("gp_")]:
+        row, loo = one(name, data)
+        rows.append(row)
+        whole = loo if name == "all GPs" else whole
+    return rows, whole
+
+
+def _csv(rows: list[dict], columns) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def loo_report(tree: xr.DataTree, out_dir: str | Path, *, worst: int = 5) -> Path:
+    """Write ``loo.csv``, ``loo.md``, ``psense.csv`` and ``psense.md`` into ``out_dir``; returns
+    the path of ``loo.md``."""
+
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, whole = loo_rows(tree)
+    write_text(out / "loo.csv", _csv(rows, COLUMNS))
+    post = tree["posterior"]
+    draws = post.sizes["chain"] * post.sizes["draw"]
+    md = ["# PSIS-LOO of the NUTS posterior", "",
+          f"Leave-one-pedestrian-out (all of a training pedestrian's pairs held out together), "
+          f"{draws} draws; `all GPs` adds each pedestrian's x and y terms of their goal's GPs. "
+          f"Pareto k above `good_k` means the importance sampling of that pedestrian is unreliable.", "",
+          "| tree | ELPD | SE | p_loo | pedestrians | max Pareto k | k > good_k | good_k |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if not np.isfinite(r["elpd"]):
+            md.append(f"| {r['tree']} | not computed: too few draws for Pareto smoothing | | | | | | |")
+            continue
+        md.append(f"| {r['tree']} | {r['elpd']:.1f} | {r['se']:.1f} | {r['p_loo']:.1f} | {r['pedestrians']} | "
+                  f"{r['max_k']:.2f} | {r['k_above_good']} | {r['good_k']:.2f} |")
+    if whole is None:
+        write_text(out / "loo.md", "\n".join(md) + "\n")
+        _psense(tree, out, draws)
+        return out / "loo.md"
+    k = np.asarray(whole.pareto_k.values).reshape(-1)
+    ped = np.asarray(tree["log_likelihood"]["pedestrian"].values)
+    order = np.argsort(-k)[:worst]
+    md += ["", f"The {len(order)} pedestrians with the largest Pareto k (whole model):", "",
+           "| pedestrian | Pareto k | elpd_loo |", "|---|---|---|"]
+    elpd_i = np.asarray(whole.elpd_i.values).reshape(-1)
+    md += [f"| {int(ped[i])} | {k[i]:.2f} | {elpd_i[i]:.1f} |" for i in order]
+    write_text(out / "loo.md", "\n".join(md) + "\n")
+    _psense(tree, out, draws)
+    return out / "loo.md"
+
+
+def _psense(tree: xr.DataTree, out: Path, draws: int) -> None:
+    import warnings
+
+    import arviz_stats
+
+    ps = ["# Prior sensitivity of the NUTS posterior (power scaling)", "",
+          "`arviz_stats.psense_summary` on the whole model: the sensitivity of each parameter's "
+          "posterior to power-scaling the weak prior and the likelihood, and ArviZ's diagnosis "
+          "(threshold 0.05).", ""]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            summary = arviz_stats.psense_summary(tree)
+    except ValueError as exc:  # too few draws for the Pareto-smoothed weights
+        ps.append(f"Not computed with {draws} draws: {exc}.")
+        write_text(out / "psense.csv", "parameter,prior,likelihood,diagnosis\n")
+    else:
+        write_text(out / "psense.csv", summary.to_csv())
+        ps += ["| parameter | prior | likelihood | diagnosis |", "|---|---|---|---|"]
+        for name, row in summary.iterrows():
+            ps.append(f"| {name} | {float(row['prior']):.3f} | {float(row['likelihood']):.3f} | {row['diagnosis']} |")
+    write_text(out / "psense.md", "\n".join(ps) + "\n")

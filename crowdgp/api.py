@@ -1,0 +1,203 @@
+"""crowdgp's Python API: load a scene, fit the interaction model, read its DataTree, predict, score,
+compare. The CLI's ``fit`` and ``predict`` call these functions; nothing in the core imports them.
+
+The model is the paper's (Vemula et al. 2017): per goal and axis a GP from the occupancy grid to the
+velocity (eqs. 3-4), goals inferred from the GPs (eq. 5), the crowd predicted jointly (Algorithm 1).
+
+>>> from crowdgp import api                                     # doctest: +SKIP
+>>> scene = api.load_scene()          # --data, $CROWDGP_DATA or the fetched ETH scene
+>>> fit = api.fit(scene, inference="ml")    # the paper's type-II ML; "map": weak prior; "nuts"
+>>> forecast = api.predict(fit, scene, frame=9000, horizon=12, seed=0)
+>>> api.score(forecast, scene)["ade_m"]      # per agent, metres
+
+Inference (``fit``):
+
+- ``"ml"``: type-II maximum likelihood under flat priors (the paper; ``Config.prior = "flat"``);
+- ``"map"``: the mode under the weak priors of :mod:`crowdgp.models.interaction`;
+- ``"nuts"``: the posterior under the same weak priors (NumPyro NUTS, one sampler per GP); its
+  :attr:`Fit.tree` is the complete ArviZ ``DataTree`` (:mod:`crowdgp.inference.nuts_fit`), so
+  ``arviz_stats.loo(fit.tree)``, :func:`compare` and every ArviZ plot work on it.
+
+A point fit's :attr:`Fit.tree` holds its hyperparameters as a one-draw ``posterior`` and its
+per-pedestrian leave-one-out terms at that point (``log_likelihood``, plug-in: the point was fitted
+on these data, so the sum is optimistic; :func:`elpd_plugin`). PSIS-LOO needs posterior draws.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import xarray as xr
+
+from crowdgp.config import Config
+
+INFERENCE = ("ml", "map", "nuts")
+
+
+class Fit(NamedTuple):
+    """A fitted interaction model.
+
+    Attributes:
+        model: the point fit the predictors use (:class:`~crowdgp.inference.map_fit.InteractionFit`;
+            for NUTS, at the posterior median).
+        tree: an ArviZ ``DataTree`` (module docstring). config: the options it was fitted with.
+        inference: ``"ml"``, ``"map"`` or ``"nuts"``. data_hash: the scene's SHA-256.
+        goal_data: the training pairs by goal (:func:`crowdgp.models.features.pairs_by_goal`).
+        seconds: wall time of the fit, s (compilation included).
+    """
+
+    model: object
+    tree: xr.DataTree
+    config: Config
+    inference: str
+    data_hash: str
+    goal_data: object
+    seconds: float
+
+
+def load_scene(path: str | Path | None = None, *, config: Config | None = None):
+    """The scene at ``path`` (an ewap folder), else ``$CROWDGP_DATA``, else what ``crowdgp data
+    fetch`` downloaded (:func:`crowdgp.datapaths.locate_scene`)."""
+    from crowdgp.datapaths import locate_scene
+    from crowdgp.scene import read_scene
+
+    config = config or Config()
+    return read_scene(locate_scene(None if path is None else str(path)), seconds_per_step=config.seconds_per_step)
+
+
+def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int | None = None,
+        num_chains: int | None = None, num_warmup: int | None = None, num_samples: int | None = None,
+        workers: int = 1, progress: bool = False) -> Fit:
+    """Fit the ``2G`` GPs on the first ``config.num_train`` pedestrians of ``scene``.
+
+    Args:
+        inference: ``"ml"``, ``"map"`` or ``"nuts"`` (module docstring); it sets ``config.prior``.
+        config: every option (default ``Config()``); the method ``ours`` of the study fits with
+            :func:`crowdgp.inference.ours_predictor.ours_config` applied to it.
+        seed, num_chains, num_warmup, num_samples: NUTS settings (default: the config's ``nuts_*``).
+        workers: GPs sampled at once in worker processes (NUTS).
+    """
+    import time
+
+    import crowdgp
+
+    crowdgp.enable_x64()
+    if inference not in INFERENCE:
+        raise ValueError(f"inference must be one of {INFERENCE}, got {inference!r}")
+    config = config or Config()
+    t0 = time.perf_counter()
+    if inference == "nuts":
+        from crowdgp.inference.nuts_fit import run_nuts_fit
+        from crowdgp.models.features import pairs_by_goal, train_split
+
+        config = config.replace(prior="weak")
+        nf = run_nuts_fit(scene, config, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
+                          seed=seed, progress=progress, workers=workers)
+        goal_data = pairs_by_goal(scene, config, train_split(scene, config.num_train).train_ids)
+        return Fit(nf.fit, nf.posterior, config, inference, scene.data_hash, goal_data, time.perf_counter() - t0)
+    from crowdgp.inference.training import train
+
+    config = config.replace(prior="flat" if inference == "ml" else "weak")
+    trained = train(scene, config)
+    tree = point_tree(trained.fit, trained.goal_data, config)
+    return Fit(trained.fit, tree, config, inference, scene.data_hash, trained.goal_data, time.perf_counter() - t0)
+
+
+def point_tree(model, goal_data, config: Config) -> xr.DataTree:
+    """A point fit as a DataTree: ``posterior`` (one chain, one draw; dims goal, axis[, cell]),
+    ``log_likelihood`` (the plug-in leave-one-pedestrian-out terms at the point) and
+    ``observed_data`` (the training velocities, ``(pair, axis)``)."""
+    import jax
+
+    from crowdgp.inference.map_fit import AXES, goal_pairs
+    from crowdgp.inference.posterior_groups import GPData, pointwise_log_likelihood
+
+    h = model.hyper
+    sites = {"sigma_f": h.sigma_f, "sigma_n": h.sigma_n, "mean": h.mean, "lengthscale": h.lengthscale}
+    post = xr.Dataset({k: (("chain", "draw", "goal", "axis") + (("cell",) if k == "lengthscale" else ()),
+                           np.asarray(v)[None, None]) for k, v in sites.items()},
+                      coords={"goal": np.arange(h.sigma_f.shape[0]), "axis": list(AXES)})
+    data, layout, velocity = goal_pairs(goal_data)
+    terms, peds = [], []
+    for g, pairs in enumerate(goal_data.pairs):
+        ids = np.unique(pairs.ped_ids)
+        per_axis = 0.0
+        for a in range(2):
+            cut = lambda x, g=g, a=a: x[g : g + 1, a : a + 1]  # noqa: E731
+            gp = GPData(jax.tree.map(cut, data), jax.tree.map(cut, layout), cut(velocity), ids)
+            draw = {k: np.asarray(v)[g : g + 1, a : a + 1][None] for k, v in sites.items()}
+            per_axis = per_axis + pointwise_log_likelihood(draw, gp, mean_function="constant",
+                                                           jitter=config.jitter)[0][0]
+        terms.append(per_axis)
+        peds.append(ids)
+    log_lik = xr.Dataset({"velocity": (("chain", "draw", "pedestrian"), np.concatenate(terms)[None, None])},
+                         coords={"pedestrian": np.concatenate(peds)},
+                         attrs={"plug_in": "leave-one-pedestrian-out at the fitted point, not a posterior"})
+    velocity_all = np.concatenate([np.asarray(p.velocities) for p in goal_data.pairs])
+    observed = xr.Dataset({"velocity": (("pair", "axis"), velocity_all)}, coords={"axis": list(AXES)})
+    return xr.DataTree.from_dict({"posterior": post, "log_likelihood": log_lik, "observed_data": observed})
+
+
+def elpd_plugin(fit_: Fit) -> tuple[float, float]:
+    """A point fit's plug-in ELPD: the sum of its leave-one-pedestrian-out terms at the fitted point
+    and the standard error over pedestrians, nats (optimistic: the point saw these data)."""
+    if fit_.inference == "nuts":
+        raise ValueError("a NUTS fit has posterior draws: use arviz_stats.loo(fit.tree) (PSIS-LOO)")
+    terms = np.asarray(fit_.tree["log_likelihood"]["velocity"].values).reshape(-1)
+    return float(terms.sum()), float(np.sqrt(len(terms)) * terms.std(ddof=1))
+
+
+def compare(fits: dict[str, Fit]):
+    """PSIS-LOO comparison of posterior fits (``arviz_stats.compare`` on their trees): ELPD, its
+    standard error, the differences with their standard errors, ``p_loo`` and Pareto k warnings."""
+    import arviz_stats
+
+    point = [name for name, f in fits.items() if f.inference != "nuts"]
+    if point:
+        raise ValueError(f"{point}: point fits have no posterior draws for PSIS-LOO (fit with inference='nuts'; "
+                         "elpd_plugin gives a point fit's own leave-one-pedestrian-out sum)")
+    return arviz_stats.compare({name: f.tree for name, f in fits.items()})
+
+
+def predict(fit_: Fit, scene, frame: int, horizon: int = 12, *, seed: int = 0, num_samples: int | None = None,
+            robot: int | None = None, robot_goal: int | None = None, grid_mode: str = "mean"):
+    """Joint Monte Carlo prediction of the crowd at ``frame`` (Algorithm 1; only what is observed
+    up to ``frame`` is used): a :class:`~crowdgp.inference.predict.CrowdForecast` with ``samples_px``
+    ``(S, H, N, 2)``, metres beside them, the goal posteriors and the observed paths."""
+    import jax
+
+    from crowdgp.inference.predict import predict as _predict
+
+    config = fit_.config
+    return _predict(fit_.model, scene, frame, horizon, key=jax.random.key(seed), robot=robot, robot_goal=robot_goal,
+                    num_samples=num_samples or config.num_samples, config=config, grid_mode=grid_mode)
+
+
+def score(forecast, scene) -> dict[str, np.ndarray]:
+    """Per agent of ``forecast``, against the recorded future of ``scene``: ``ade_m`` / ``fde_m`` of
+    the sample mean (metres, over the steps the agent is recorded), ``energy_m`` (the energy score
+    of the samples, metres) and ``steps`` (recorded future steps, 0: not scored, NaN scores)."""
+    from crowdgp.analysis.sample_metrics import energy_score
+
+    samples = np.asarray(forecast.samples_m)  # (S, H, N, 2)
+    s, h, n, _ = samples.shape
+    truth = np.full((n, h, 2), np.nan)
+    for i, pid in enumerate(np.asarray(forecast.agent_ids)):
+        track = scene.track(int(pid))
+        where = {int(f): k for k, f in enumerate(track.frames)}
+        for k, f in enumerate(np.asarray(forecast.frames)):
+            if int(f) in where:
+                truth[i, k] = track.world[where[int(f)]]
+    recorded = np.isfinite(truth[..., 0])
+    steps = np.where(recorded.all(1), h, np.argmin(recorded, axis=1)).astype(np.int64)
+    mean = np.asarray(forecast.mean_m).transpose(1, 0, 2)  # (N, H, 2)
+    err = np.linalg.norm(mean - truth, axis=-1)
+    ade = np.array([err[i, : steps[i]].mean() if steps[i] else np.nan for i in range(n)])
+    fde = np.array([err[i, steps[i] - 1] if steps[i] else np.nan for i in range(n)])
+    energy = np.full(n, np.nan)
+    ok = steps > 0
+    if ok.any():
+        energy[ok] = energy_score(samples.transpose(2, 0, 1, 3)[ok], truth[ok], steps[ok], h)
+    return {"ade_m": ade, "fde_m": fde, "energy_m": energy, "steps": steps}

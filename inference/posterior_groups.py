@@ -1,0 +1,245 @@
+"""The ArviZ groups of one interaction GP's posterior beyond its draws (Vemula et al. 2017, eq. 4).
+
+For one GP (one goal, one axis), from its posterior draws and its data, the groups a
+statistician's workflow reads (ArviZ's ``loo``, ``compare``, ``loo_pit``, ``psense``,
+``plot_ppc_*``, ``plot_prior_posterior``):
+
+- ``log_likelihood``: ``velocity`` ``(chain, draw, pedestrian)``, the leave-one-pedestrian-out
+  predictive ``log p(y_i | y_-i, theta)`` with all of a pedestrian's pairs held out together
+  (:func:`crowdgp.models.gp_pointwise.collapsed_group_terms`). The GP does not factorise over
+  pairs, so these are the pointwise terms of the non-factorised model (Burkner, Gabry & Vehtari
+  2021): PSIS-LOO on them estimates leave-one-pedestrian-out predictive accuracy.
+  ``velocity_pair`` ``(chain, draw, pair)`` gives the same per pair, for pair-level checks.
+- ``log_prior``: each hyperparameter's weak-prior log density ``(chain, draw)`` (lengthscales
+  summed over cells), what ``psense`` power-scales.
+- ``prior`` and ``prior_predictive``: draws of the hyperparameters from the weak prior (one
+  chain) and replicated velocities from them.
+- ``posterior_predictive``: replicated velocities ``(chain, draw, pair)``, one per posterior draw
+  (``numpyro.infer.Predictive`` on the model; float32, px/step).
+- ``observed_data``: the GP's raw training velocities ``(pair,)``, px/step.
+
+The per-draw work runs as ``lax.map`` in batches, so memory stays at a batch of ``U x U``
+matrices whatever the number of draws.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import xarray as xr
+from numpy.typing import NDArray
+
+from crowdgp.models.gp import Collapsed, Hyper, PairLayout, data_mean
+from crowdgp.models.gp_pointwise import collapsed_group_terms, group_rows
+from crowdgp.models.interaction import interaction_model, prior_log_density
+
+#: the hyperparameter sites and their per-GP dims (after the sample dims)
+SITE_DIMS = {"sigma_f": (), "sigma_n": (), "mean": (), "lengthscale": ("cell",)}
+_BATCH = 64
+
+
+class GPData(NamedTuple):
+    """One GP's data with batch ``(1, 1)`` (the model's shapes), trimmed to its own size.
+
+    Attributes:
+        data: collapsed grids. layout: the raw pairs. velocity: ``(1, 1, n)`` px/step.
+        pedestrians: ``(P,)`` ids of the pedestrians, in the order of ``layout.group``.
+    """
+
+    data: Collapsed
+    layout: PairLayout
+    velocity: jax.Array
+    pedestrians: NDArray[np.int64]
+
+
+def _hyper_of(draw: dict, gp: GPData, mean_function: str) -> Hyper:
+    """One draw's hyperparameters as a scalar :class:`Hyper` (batch ``()``)."""
+    if mean_function == "constant":
+        mean = draw["mean"][0, 0]
+    elif mean_function == "fixed":
+        mean = data_mean(gp.data)[0, 0]
+    else:
+        mean = jnp.zeros(())
+    return Hyper(draw["sigma_f"][0, 0], draw["lengthscale"][0, 0], draw["sigma_n"][0, 0], mean)
+
+
+def pointwise_log_likelihood(draws: dict, gp: GPData, *, mean_function: str, jitter: float) -> tuple[NDArray, NDArray]:
+    """Leave-one-out terms at every draw: ``(S, P)`` per pedestrian and ``(S, n)`` per pair.
+
+    ``draws``: site arrays with one leading sample axis ``S`` then the model's ``(1, 1, ...)``.
+    """
+    rows = jnp.asarray(group_rows(np.asarray(gp.layout.group[0, 0]), len(gp.pedestrians)))
+    sites = {k: jnp.asarray(v) for k, v in draws.items() if k in SITE_DIMS}
+    groups, pairs = _pointwise(sites, gp.data, gp.layout, gp.velocity, rows, mean_function, jitter)
+    return np.asarray(groups), np.asarray(pairs)
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "jitter"))
+def _pointwise(sites, data, layout, velocity, rows, mean_function, jitter):
+    gp = GPData(data, layout, velocity, None)
+    one_data = jax.tree.map(lambda a: a[0, 0], data)
+    one_layout = jax.tree.map(lambda a: a[0, 0], layout)
+
+    def one(draw):
+        return collapsed_group_terms(_hyper_of(draw, gp, mean_function), one_data, one_layout, velocity[0, 0],
+                                     rows, jitter)
+
+    return jax.lax.map(one, sites, batch_size=_BATCH)
+
+
+def log_prior(draws: dict, gp: GPData, *, mean_function: str) -> dict[str, NDArray]:
+    """Each site's weak-prior log density at every draw ``(S,)`` (lengthscales summed)."""
+    sites = {k: jnp.asarray(v) for k, v in draws.items() if k in _sampled(mean_function)}
+    out = _log_prior(sites, gp.data, mean_function)
+    return {k: np.asarray(v).reshape(len(v), -1).sum(-1) for k, v in out.items()}
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function",))
+def _log_prior(sites, data, mean_function):
+    return jax.vmap(lambda p: prior_log_density(p, data, mean_function=mean_function))(sites)
+
+
+def _model(mean_function: str, jitter: float):
+    return functools.partial(interaction_model, mean_function=mean_function, prior="weak", jitter=jitter)
+
+
+def posterior_predictive(key, draws: dict, gp: GPData, *, mean_function: str, jitter: float) -> NDArray:
+    """Replicated velocities ``(S, n)`` from :func:`interaction_model` at every draw
+    (``numpyro.infer.Predictive``, compiled once per data shape)."""
+    sites = {k: jnp.asarray(v) for k, v in draws.items() if k in _sampled(mean_function)}
+    return np.asarray(_replicate(key, sites, gp.data, gp.layout, mean_function, jitter))[:, 0, 0]
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "jitter"))
+def _replicate(key, sites, data, layout, mean_function, jitter):
+    from numpyro.infer import Predictive
+
+    return Predictive(_model(mean_function, jitter), posterior_samples=sites, return_sites=["velocity"])(
+        key, data, layout)["velocity"]
+
+
+def prior_draws(key, num_draws: int, gp: GPData, *, mean_function: str, jitter: float) -> dict[str, NDArray]:
+    """``num_draws`` hyperparameters from the weak prior and replicated velocities from each:
+    site arrays ``(num_draws, 1, 1, ...)``, ``velocity (num_draws, 1, 1, n)``."""
+    return {k: np.asarray(v) for k, v in _prior(key, gp.data, gp.layout, mean_function, jitter, num_draws).items()}
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "jitter", "num_draws"))
+def _prior(key, data, layout, mean_function, jitter, num_draws):
+    from numpyro.infer import Predictive
+
+    sites = list(_sampled(mean_function)) + ["velocity"]
+    return Predictive(_model(mean_function, jitter), num_samples=num_draws, return_sites=sites)(key, data, layout)
+
+
+def _sampled(mean_function: str) -> tuple[str, ...]:
+    return ("sigma_f", "lengthscale", "sigma_n") + (("mean",) if mean_function == "constant" else ())
+
+
+def _site_dataset(draws: dict, chains: int, names) -> xr.Dataset:
+    """Site arrays ``(chains * draws, 1, 1, ...)`` -> a Dataset ``(chain, draw[, cell])``."""
+    out = {}
+    for name in names:
+        arr = np.asarray(draws[name])
+        arr = arr.reshape((chains, -1) + arr.shape[3:])
+        out[name] = (("chain", "draw") + SITE_DIMS[name], arr)
+    return xr.Dataset(out)
+
+
+def gp_groups(key, samples: dict, gp: GPData, *, mean_function: str, jitter: float,
+              num_prior_draws: int) -> dict[str, xr.Dataset]:
+    """Every group of one GP's tree beyond ``posterior`` and ``sample_stats`` (module docstring).
+
+    Args:
+        key: a JAX key (prior and predictive draws). samples: the sampler's draws grouped by
+            chain, each ``(chain, draw, 1, 1, ...)``. gp: the GP's data.
+        num_prior_draws: draws of the ``prior`` and ``prior_predictive`` groups (one chain).
+    """
+    k_prior, k_post = jax.random.split(key)
+    chains, draws_per_chain = np.shape(samples["sigma_f"])[:2]
+    flat = {k: np.asarray(v).reshape((-1,) + np.shape(v)[2:]) for k, v in samples.items()}
+    peds, _ = pointwise_log_likelihood(flat, gp, mean_function=mean_function, jitter=jitter)
+    n = int(np.asarray(gp.layout.mask).sum())
+    shape = (chains, draws_per_chain)
+    pair_coord = {"pair": np.arange(n)}
+    ped_coord = {"pedestrian": np.asarray(gp.pedestrians)}
+    log_lik = xr.Dataset(
+        {"velocity": (("chain", "draw", "pedestrian"), peds.reshape(shape + peds.shape[1:]))},
+        coords=ped_coord,
+    )
+    lp = log_prior(flat, gp, mean_function=mean_function)
+    log_prior_ds = xr.Dataset({k: (("chain", "draw"), v.reshape(shape)) for k, v in lp.items()})
+    ppc = posterior_predictive(k_post, flat, gp, mean_function=mean_function, jitter=jitter)
+    post_pred = xr.Dataset({"velocity": (("chain", "draw", "pair"),
+                                         ppc[:, :n].reshape(shape + (n,)).astype(np.float32), {"units": "px/step"})},
+                           coords=pair_coord)
+    prior = prior_draws(k_prior, num_prior_draws, gp, mean_function=mean_function, jitter=jitter)
+    prior_ds = _site_dataset(prior, 1, _sampled(mean_function))
+    prior_pred = xr.Dataset({"velocity": (("chain", "draw", "pair"),
+                                          prior["velocity"][:, 0, 0, :n][None].astype(np.float32),
+                                          {"units": "px/step"})}, coords=pair_coord)
+    observed = xr.Dataset({"velocity": (("pair",), np.asarray(gp.velocity)[0, 0, :n], {"units": "px/step"})},
+                          coords=pair_coord)
+    return {"log_likelihood": log_lik, "log_prior": log_prior_ds, "posterior_predictive": post_pred,
+            "prior": prior_ds, "prior_predictive": prior_pred, "observed_data": observed}
+
+
+AXES = ("x", "y")
+
+
+def gp_name(g: int, a: int) -> str:
+    """The child tree of GP ``(g, a)`` in a posterior file: ``gp_<goal>_<axis>``."""
+    return f"gp_{g}_{AXES[a]}"
+
+
+def gp_tree(result, mean_function: str) -> dict[str, xr.Dataset]:
+    """One GP's complete tree (groups by name) from its sampler's result: ``posterior`` and
+    ``sample_stats`` without the goal/axis dims (one sampler: ``plot_energy``, ``rhat``, ``ess``
+    work on it as on any model), then :func:`gp_groups`."""
+    squeeze = lambda ds: ds.squeeze(("goal", "axis"), drop=True)  # noqa: E731
+    post = squeeze(result.posterior)
+    if mean_function != "constant" and "mean" in post:
+        post = post.drop_vars("mean") if mean_function == "zero" else post
+    out = {"posterior": post, "sample_stats": squeeze(result.stats), **result.groups}
+    for ds in out.values():
+        ds.attrs.update(goal=int(result.g), axis=AXES[result.a])
+    return out
+
+
+def assemble_groups(done: dict, goal_data, num_goals: int) -> dict[str, xr.Dataset]:
+    """The root's stacked groups from the per-GP results ``done[(g, a)]``:
+
+    - ``log_likelihood``: ``velocity (chain, draw, pedestrian)`` over every training pedestrian,
+      the sum of the x and y GPs' leave-one-pedestrian-out terms of the pedestrian's goal (the
+      GPs are independent given their hyperparameters, and the joint posterior is the product
+      of the per-GP posteriors, so draw ``(c, d)`` of every GP is one joint draw);
+    - ``log_prior``: each site ``(chain, draw, goal, axis)``; ``prior``: the prior draws with
+      goal/axis dims; ``observed_data``: ``velocity (pair, axis)``, px/step, every goal's pairs in
+      goal order; ``constant_data``: ``pair_goal``, ``pair_pedestrian``, ``pair_frame``.
+    """
+    lls, peds = [], []
+    for g in range(num_goals):
+        ll = sum(done[(g, a)].groups["log_likelihood"]["velocity"] for a in range(2))
+        lls.append(ll)
+        peds.append(ll["pedestrian"].values)
+    log_lik = xr.Dataset({"velocity": xr.concat(lls, dim="pedestrian")})
+
+    def stack(group):
+        per_goal = [xr.concat([done[(g, a)].groups[group].expand_dims({"goal": [g], "axis": [AXES[a]]})
+                               for a in range(2)], dim="axis") for g in range(num_goals)]
+        return xr.concat(per_goal, dim="goal").transpose("chain", "draw", "goal", "axis", ...)
+
+    velocity = np.concatenate([np.asarray(p.velocities) for p in goal_data.pairs])
+    observed = xr.Dataset({"velocity": (("pair", "axis"), velocity, {"units": "px/step"})},
+                          coords={"pair": np.arange(len(velocity)), "axis": list(AXES)})
+    const = xr.Dataset({
+        "pair_goal": ("pair", np.concatenate([np.full(len(p.velocities), g) for g, p in enumerate(goal_data.pairs)])),
+        "pair_pedestrian": ("pair", np.concatenate([np.asarray(p.ped_ids) for p in goal_data.pairs])),
+        "pair_frame": ("pair", np.concatenate([np.asarray(p.frames) for p in goal_data.pairs])),
+    }, coords={"pair": np.arange(len(velocity))})
+    return {"log_likelihood": log_lik, "log_prior": stack("log_prior"), "prior": stack("prior"),
+            "observed_data": observed, "constant_data": const}
