@@ -107,6 +107,28 @@ def loo_report(tree: xr.DataTree, out_dir: str | Path, *, worst: int = 5) -> Pat
     return out / "loo.md"
 
 
+def posterior_record(posterior_path: str | Path, tree: xr.DataTree, config, data_hash: str, out_dir: str | Path) -> Path:
+    """``run.json`` beside a posterior's reports: the file's SHA-256 and size (it is regenerated,
+    not committed), the sampler's settings and times, and the provenance block."""
+    import json
+
+    from crowdgp.provenance import stamp
+    from crowdgp.scene import sha256_file
+
+    path = Path(posterior_path)
+    keep = ("inference", "num_chains", "num_warmup", "num_samples", "target_accept", "max_tree_depth",
+            "chain_method", "workers", "wall_seconds")
+    sampler = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in tree.attrs.items() if k in keep}
+    for k in ("gp_seconds", "groups_seconds"):
+        if k in tree.attrs:
+            sampler[k] = [float(x) for x in np.ravel(tree.attrs[k])]
+    record = {"posterior": path.name, "posterior_sha256": sha256_file(path), "posterior_bytes": path.stat().st_size,
+              "groups": sorted(tree.children), "sampler": sampler, **stamp(config, data_hash)}
+    out = Path(out_dir) / "run.json"
+    write_text(out, json.dumps(record, indent=2) + "\n")
+    return out
+
+
 def _psense(tree: xr.DataTree, out: Path, draws: int) -> None:
     import warnings
 

@@ -173,7 +173,7 @@ def _fit_nuts(args, scene, config) -> int:
     """``crowdgp fit --inference nuts``: posterior file, diagnostics report, prior predictive check."""
     from crowdgp.analysis.diagnostics import diagnostics_report
     from crowdgp import api
-    from crowdgp.analysis.loo_report import loo_report
+    from crowdgp.analysis.loo_report import loo_report, posterior_record
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.posterior_file import save_posterior
 
@@ -187,6 +187,7 @@ def _fit_nuts(args, scene, config) -> int:
     paths = figure_paths(out, args.reports)
     report = diagnostics_report(nf.tree, paths["diagnostics"])
     loo = loo_report(nf.tree, paths["diagnostics"])
+    posterior_record(out, nf.tree, config, scene.data_hash, paths["diagnostics"])
     prior, _ = run_prior_check(scene, config, paths["prior_check"])
     for w in report.warnings:
         print(f"WARNING: {w}")
@@ -362,6 +363,8 @@ _LATER: list[tuple[str, str, str]] = [
      "crowdgp's model choices on time folds of the training pedestrians (or --final: the one test run)"),
     ("sensitivity", "crowdgp.commands.cmd_sensitivity",
      "the paper's model under the choices the paper leaves open, on time folds of the training part"),
+    ("check", "crowdgp.commands.cmd_check",
+     "simulation-based calibration of the NUTS sampler of the paper's GPs"),
 ]
 def _sensitivity_args(p):
     from crowdgp.analysis.sensitivity import VARIANTS
@@ -380,8 +383,18 @@ def _sensitivity_args(p):
     p.add_argument("--no-progress", action="store_true")
 
 
+def _check_args(p):
+    _add_common(p)
+    p.add_argument("--model", choices=("ours",), default="ours",
+                   help="ours: the paper's GPs (the scene's smallest GP, on its real training grids)")
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "workflow" / "check"),
+                   help="output folder (default reports/workflow/check)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+
+
 _LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args,
-                     "ablation": _ablation_args, "sensitivity": _sensitivity_args}
+                     "ablation": _ablation_args, "sensitivity": _sensitivity_args, "check": _check_args}
 
 
 def main(argv: list[str] | None = None) -> int:

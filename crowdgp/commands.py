@@ -244,6 +244,18 @@ def cmd_sensitivity(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    """``crowdgp check``: simulation-based calibration (:mod:`crowdgp.analysis.check`)."""
+    from crowdgp.analysis.check import run_check
+
+    config = _load_config(args)
+    scene = _scene(args, config)
+    md = run_check(scene, config, args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress)
+    print(md.read_text())
+    print(f"written: {md}, {md.with_name('sbc.csv')}, {md.with_name('sbc_ranks.csv')}, {md.with_name('sbc_ecdf.png')}")
+    return 0
+
+
 def cmd_ablation(args) -> int:
     """``crowdgp ablation``: the fold ablation, the one test run (``--final``) or paired
     differences of a reproduce folder (``--paired-from``)."""

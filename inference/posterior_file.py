@@ -12,7 +12,7 @@ The file is the ArviZ 1.x ``DataTree`` of :func:`crowdgp.inference.nuts_fit.fit_
 - ``log_likelihood`` (per training pedestrian), ``log_prior``, ``prior``, ``observed_data`` and a
   complete child tree per GP (:mod:`crowdgp.inference.nuts_fit`), for ArviZ's workflow
   (``loo``, ``compare``, ``psense``, ``plot_energy`` on a child). With the predictive groups the
-  file grows with draws x pairs (ETH, 4 x 1000 draws: about 45 MB), so report folders record its
+  file grows with draws x pairs (ETH, 4 x 1000 draws: 67 MB), so report folders record its
   SHA-256 and do not commit it.
 
 Root attributes carry the config (JSON), the data SHA-256, the code version, package versions,
