@@ -8,7 +8,13 @@ Everything is computed by ArviZ on the tree of :mod:`crowdgp.inference.nuts_fit`
   ArviZ's threshold (``good_k``, which depends on the number of draws); the pedestrians with the
   largest k;
 - ``psense.csv`` / ``psense.md``: ``arviz_stats.psense_summary`` on the whole model (power-scaling
-  sensitivity of each parameter to the weak prior and to the likelihood; Kallioinen et al. 2023).
+  sensitivity of each parameter to the weak prior and to the likelihood; Kallioinen et al. 2023);
+- ``ppc.csv`` / ``ppc.md``: posterior predictive checks per goal of the quantities a walker is
+  made of: the mean and the standard deviation of the speed over the goal's training pairs, and
+  the mean heading (circular). A replicated pair is the x and y GPs' replicated velocities at the
+  same draw (the two GPs are independent given their hyperparameters). Reported: the observed
+  value, the replicated median and 90% interval, and the posterior predictive p-value
+  ``P(T(y_rep) >= T(y))`` (near 0 or 1: the model does not reproduce that feature).
 
 The pointwise unit and what PSIS-LOO estimates with it are in ``docs/workflow.md``.
 """
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from numpy.typing import NDArray
 
 from crowdgp.atomic import write_text
 
@@ -105,6 +112,56 @@ def loo_report(tree: xr.DataTree, out_dir: str | Path, *, worst: int = 5) -> Pat
     write_text(out / "loo.md", "\n".join(md) + "\n")
     _psense(tree, out, draws)
     return out / "loo.md"
+
+
+PPC_STATS = ("mean speed", "sd of speed", "mean heading")
+
+
+def _stats(vx: NDArray, vy: NDArray) -> dict[str, NDArray]:
+    """The PPC statistics over the last axis (pairs): px/step and degrees."""
+    speed = np.hypot(vx, vy)
+    heading = np.degrees(np.arctan2(np.mean(vy / np.maximum(speed, 1e-12), -1),
+                                    np.mean(vx / np.maximum(speed, 1e-12), -1)))
+    return {"mean speed": speed.mean(-1), "sd of speed": speed.std(-1), "mean heading": heading}
+
+
+def ppc_rows(tree: xr.DataTree) -> list[dict]:
+    """One row per goal and statistic (:data:`PPC_STATS`); needs the child trees' predictive groups."""
+    goals = sorted({int(n.split("_")[1]) for n in tree.children if n.startswith("gp_")})
+    rows = []
+    for g in goals:
+        x, y = tree[f"gp_{g}_x"], tree[f"gp_{g}_y"]
+        obs = _stats(x["observed_data"]["velocity"].values, y["observed_data"]["velocity"].values)
+        rx = np.asarray(x["posterior_predictive"]["velocity"].values, dtype=np.float64)
+        ry = np.asarray(y["posterior_predictive"]["velocity"].values, dtype=np.float64)
+        rep = _stats(rx.reshape(-1, rx.shape[-1]), ry.reshape(-1, ry.shape[-1]))
+        for name in PPC_STATS:
+            r, o = rep[name], float(obs[name])
+            if name == "mean heading":  # circular: the replicated headings around the observed one
+                r = o + (r - o + 180.0) % 360.0 - 180.0
+            lo, med, hi = np.quantile(r, [0.05, 0.5, 0.95])
+            rows.append({"goal": g, "statistic": name, "observed": o, "replicated_median": float(med),
+                         "replicated_5": float(lo), "replicated_95": float(hi),
+                         "p_value": float(np.mean(r >= o)), "pairs": int(rx.shape[-1])})
+    return rows
+
+
+def ppc_report(tree: xr.DataTree, out_dir: str | Path) -> Path:
+    """Write ``ppc.csv`` and ``ppc.md`` (module docstring); returns the path of ``ppc.md``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = ppc_rows(tree)
+    write_text(out / "ppc.csv", _csv(rows, list(rows[0])))
+    md = ["# Posterior predictive checks of the training velocities", "",
+          "Per goal, over its training pairs: the observed statistic, its replicated median and 90% "
+          "interval over the posterior draws, and P(T(y_rep) >= T(y)). Speeds in px/step, headings in "
+          "degrees (image axes).", "",
+          "| goal | statistic | observed | replicated median | replicated 90% | p-value | pairs |",
+          "|---|---|---|---|---|---|---|"]
+    md += [f"| {r['goal']} | {r['statistic']} | {r['observed']:.2f} | {r['replicated_median']:.2f} | "
+           f"[{r['replicated_5']:.2f}, {r['replicated_95']:.2f}] | {r['p_value']:.3f} | {r['pairs']} |" for r in rows]
+    write_text(out / "ppc.md", "\n".join(md) + "\n")
+    return out / "ppc.md"
 
 
 def posterior_record(posterior_path: str | Path, tree: xr.DataTree, config, data_hash: str, out_dir: str | Path) -> Path:

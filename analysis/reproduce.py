@@ -143,7 +143,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bo
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
     from crowdgp.analysis.diagnostics import diagnostics_report
-    from crowdgp.analysis.loo_report import loo_report
+    from crowdgp.analysis.loo_report import loo_report, ppc_report
     from crowdgp.analysis.hyperparams import map_vs_posterior, map_vs_posterior_csv, map_vs_posterior_markdown
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.nuts_fit import run_nuts_fit
@@ -163,6 +163,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bo
     report = stages.run("diagnostics", diagnostics_report, loaded.tree, out / "diagnostics")
     if "log_likelihood" in loaded.tree.children:  # a posterior file sampled before the group existed has none
         stages.run("loo", loo_report, loaded.tree, out / "diagnostics")
+        stages.run("ppc", ppc_report, loaded.tree, out / "diagnostics")
     run_prior_check(scene, config, out / "diagnostics" / "prior_check.png")
     # the MAP of the posterior's own data and goal rule: ``ours_untuned``'s fit
     rows = map_vs_posterior(stages.run("fit (ours_untuned)", train, scene, config).fit, loaded.tree)

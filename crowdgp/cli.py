@@ -173,7 +173,7 @@ def _fit_nuts(args, scene, config) -> int:
     """``crowdgp fit --inference nuts``: posterior file, diagnostics report, prior predictive check."""
     from crowdgp.analysis.diagnostics import diagnostics_report
     from crowdgp import api
-    from crowdgp.analysis.loo_report import loo_report, posterior_record
+    from crowdgp.analysis.loo_report import loo_report, posterior_record, ppc_report
     from crowdgp.analysis.prior_check import run_prior_check
     from crowdgp.inference.posterior_file import save_posterior
 
@@ -187,14 +187,15 @@ def _fit_nuts(args, scene, config) -> int:
     paths = figure_paths(out, args.reports)
     report = diagnostics_report(nf.tree, paths["diagnostics"])
     loo = loo_report(nf.tree, paths["diagnostics"])
+    ppc_report(nf.tree, paths["diagnostics"])
     posterior_record(out, nf.tree, config, scene.data_hash, paths["diagnostics"])
     prior, _ = run_prior_check(scene, config, paths["prior_check"])
     for w in report.warnings:
         print(f"WARNING: {w}")
     if not report.warnings:
         print("diagnostics: every R-hat <= 1.01, every ESS >= 400, no divergences")
-    print(f"diagnostics report: {report.markdown}; PSIS-LOO and prior sensitivity: {loo}, "
-          f"{loo.with_name('psense.md')}; prior predictive check: {prior}")
+    print(f"diagnostics report: {report.markdown}; PSIS-LOO, prior sensitivity, predictive checks: {loo}, "
+          f"{loo.with_name('psense.md')}, {loo.with_name('ppc.md')}; prior predictive check: {prior}")
     return 0
 
 

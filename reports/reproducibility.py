@@ -36,7 +36,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: BLAS threa
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax
-import numpy as np
 
 import crowdgp
 from crowdgp.config import Config, quick_config
@@ -105,6 +104,25 @@ print("\n".join(report.warnings) or "every R-hat <= 1.01, every ESS >= 400, no d
 print(f"report: {report.markdown}")
 
 # %% [markdown]
+# ### The rest of the Bayesian workflow on the same tree (ArviZ)
+# One child tree per GP (`gp_<goal>_<axis>`, one sampler each) and, at the root, the
+# leave-one-pedestrian-out log-likelihood of every training pedestrian: PSIS-LOO, power-scaling
+# prior sensitivity and posterior predictive checks run on it as on any model
+# (`docs/workflow.md`).
+
+# %%
+import arviz_stats
+
+from crowdgp.analysis.loo_report import loo_report, ppc_report
+
+tree = posterior.tree
+print(sorted(tree.children))
+loo_md = loo_report(tree, OUT / "diagnostics")
+print(loo_md.read_text())
+print(ppc_report(tree, OUT / "diagnostics").read_text())
+print("R-hat of one GP's own sampler:", float(arviz_stats.rhat(tree["gp_0_x"])["sigma_n"]))
+
+# %% [markdown]
 # ## 5. MAP point vs posterior median and 94% interval
 # The MAP of the posterior's own training goals: `ours_untuned`'s fit.
 
@@ -131,8 +149,8 @@ print(f"frame {frame}: {len(forecast.agent_ids)} agents; samples {forecast.sampl
 
 # %% [markdown]
 # ## 7. The table: both protocols (quick run: the paper's protocol on one scenario), MAP vs NUTS
-# `reproduce` with `inference="nuts"` and the posterior above evaluates `ours` (MAP) and
-# `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
+# `reproduce` with `inference="nuts"` and the posterior above evaluates `ours` and `ours_untuned`
+# (MAP) and `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
 # run also evaluates `crowdgp` and its full-Bayes twin `crowdgp_nuts`, whose motion-prior posterior
 # (magnitude-adjusted composite likelihood, ~10 min of NUTS) it samples into `motion_posterior.nc`,
 # and `crowdgp_cal` / `crowdgp_nuts_cal`, the same two recalibrated online from the scene's recent
@@ -143,7 +161,8 @@ from crowdgp.analysis.reproduce import DEFAULT_METHODS, reproduce
 from crowdgp.analysis.samples import table_from_outputs
 from crowdgp.analysis.table import read_table_csv, table_csv
 
-methods = ["ours", "constant_velocity"] if QUICK else list(DEFAULT_METHODS)
+# ours_nuts is the full-Bayes twin of ours_untuned (the same training goals): both in the quick run
+methods = ["ours", "ours_untuned", "constant_velocity"] if QUICK else list(DEFAULT_METHODS)
 protocols = ["paper"] if QUICK else ["paper", "full"]
 run = reproduce(scene, config, OUT / "reproduction", methods=methods, protocols=protocols, progress=False,
                 inference="nuts", posterior=posterior_path)

@@ -250,7 +250,8 @@ def test_fit_inference_nuts_cli_smoke_and_report(eth_dir, tmp_path, capsys):
     text = (tmp_path / "diagnostics" / "diagnostics.md").read_text()
     assert "| parameter |" in text and "r_hat" in text and "WARNING" in text
     assert "ess bulk is below 400" in text and "only one chain" in text
-    for name in ("trace_scalars.png", "trace_sigma_n.png", "prior_check.png", "loo.md", "psense.md"):
+    for name in ("trace_scalars.png", "trace_sigma_n.png", "prior_check.png", "loo.md", "psense.md", "ppc.md",
+                 "run.json"):
         f = tmp_path / "diagnostics" / name
         assert f.is_file() and f.stat().st_size > 0, name
     # PSIS-LOO over the 50 training pedestrians, every GP's tree too (8 + 1 rows)

@@ -143,3 +143,35 @@ def test_posterior_file_keeps_every_group(tree, tmp_path):
             for group in GROUPS:
                 for var in orig[group].data_vars:
                     np.testing.assert_array_equal(child[group][var].values, orig[group][var].values)
+
+
+def test_posterior_predictive_checks_read_the_trees(tree):
+    from crowdgp.analysis.loo_report import PPC_STATS, ppc_rows
+
+    rows = ppc_rows(tree)
+    assert [(r["goal"], r["statistic"]) for r in rows] == [(g, s) for g in (0, 1) for s in PPC_STATS]
+    vx = tree["gp_1_x"]["observed_data"]["velocity"].values
+    vy = tree["gp_1_y"]["observed_data"]["velocity"].values
+    first = next(r for r in rows if r["goal"] == 1 and r["statistic"] == "mean speed")
+    assert first["observed"] == np.hypot(vx, vy).mean() and first["pairs"] == len(vx)
+    for r in rows:
+        assert 0.0 <= r["p_value"] <= 1.0 and r["replicated_5"] <= r["replicated_median"] <= r["replicated_95"]
+
+
+def test_api_compare_takes_posterior_fits_and_refuses_point_fits(tree):
+    from crowdgp import api
+    from crowdgp.inference.map_fit import fit_map
+
+    nuts = api.Fit(None, tree, Config(), "nuts", "ab" * 32, _goal_data(), 0.0)
+    worse = nuts._replace(tree=_shifted(tree, 3.0))
+    table = api.compare({"fitted": nuts, "shifted": worse})
+    assert list(table.index) == ["fitted", "shifted"]
+    point = fit_map(_goal_data(), Config(map_restarts=0))
+    ml = api.Fit(point, api.point_tree(point, _goal_data(), Config()), Config(), "ml", "ab" * 32, _goal_data(), 0.0)
+    assert ml.tree["log_likelihood"]["velocity"].shape == (1, 1, 10)
+    elpd, se = api.elpd_plugin(ml)
+    assert np.isfinite(elpd) and se > 0
+    with pytest.raises(ValueError, match="point fits"):
+        api.compare({"ml": ml, "nuts": nuts})
+    with pytest.raises(ValueError, match="PSIS-LOO"):
+        api.elpd_plugin(nuts)

@@ -66,31 +66,9 @@ def test_uniform_ranks_pass_and_piled_ranks_fail():
     assert not check.inside_band and check.ks_pvalue < 1e-6 and check.max_difference > 0.3
 
 
-def test_gp_sbc_runs_on_a_tiny_gp():
-    """The GP's SBC machinery on a tiny GP (one cell, 6 distinct grids) at smoke settings: ranks
-    in range for every parameter. Uniformity needs the full run (``crowdgp check``)."""
-    import jax
-
-    from crowdgp.analysis.sbc import gp_sbc
-    from crowdgp.inference.map_fit import goal_pairs
-    from crowdgp.inference.nuts_fit import gp_data
-    from crowdgp.models.features import GoalData, Pairs
-
-    rng = np.random.default_rng(0)
-    grids = rng.integers(0, 6, size=(40, 1)).astype(float)
-    gd = GoalData((Pairs(grids, rng.normal(size=(40, 2)), np.repeat(np.arange(8), 5), np.arange(40)),), np.array([8]))
-    gp = gp_data(*goal_pairs(gd), np.arange(8), 0, 0)
-    result = gp_sbc(gp, num_datasets=6, num_warmup=40, num_samples=40, thin=2, batch=4)
-    assert set(result.ranks) == {"sigma_f", "sigma_n", "mean", "lengthscale[0]"}
-    assert result.num_draws == 20
-    for r in result.ranks.values():
-        assert r.shape == (6,) and np.all((r >= 0) & (r <= 20))
-    assert np.all(np.isfinite(result.truths["sigma_f"])) and result.seconds > 0
-    jax.clear_caches()
-
-
 def test_check_cli_smoke(eth_dir, tmp_path, capsys):
-    """``crowdgp check --quick``: the SBC report of ETH's smallest GP at smoke settings."""
+    """``crowdgp check --quick``: the SBC of a tiny GP (ETH's smallest, 15 grids) at smoke
+    settings, every file written, ranks in range (uniformity needs the full run)."""
     import csv
 
     from crowdgp.cli import main
