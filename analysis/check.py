@@ -44,8 +44,10 @@ def smallest_gp(scene, config):
     return gp_data(data, layout, velocity, np.unique(goal_data.pairs[g].ped_ids), g, 0), g
 
 
-def run_check(scene, config, out: str | Path, *, quick: bool = False, seed: int = 0, progress: bool = True) -> Path:
-    """SBC of the paper's GPs (module docstring); returns the path of ``sbc.md``."""
+def run_check(scene, config, out: str | Path, *, model: str, quick: bool = False, seed: int = 0,
+              progress: bool = True) -> Path:
+    """SBC of the paper's GPs (module docstring; ``model`` is the name the command was given,
+    recorded in ``run.json``); returns the path of ``sbc.md``."""
     from crowdgp.analysis.sbc import gp_sbc, plot_ecdf_difference, uniformity
     from crowdgp.provenance import stamp
 
@@ -91,7 +93,7 @@ def run_check(scene, config, out: str | Path, *, quick: bool = False, seed: int 
     md += ["", ("Every parameter passes." if not failed else f"Failing: {', '.join(failed)}.")
            + (" (Smoke settings: not a calibration verdict.)" if quick else "")]
     write_text(out / "sbc.md", "\n".join(md) + "\n")
-    run = {"command": "check", "model": "ours", "quick": quick, "seed": seed, "goal": goal,
+    run = {"command": "check", "model": model, "quick": quick, "seed": seed, "goal": goal,
            "settings": settings, "seconds": result.seconds, **stamp(config, scene.data_hash)}
     write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     return out / "sbc.md"

@@ -250,7 +250,8 @@ def cmd_check(args) -> int:
 
     config = _load_config(args)
     scene = _scene(args, config)
-    md = run_check(scene, config, args.out, quick=args.quick, seed=args.seed, progress=not args.no_progress)
+    md = run_check(scene, config, args.out, model=args.model, quick=args.quick, seed=args.seed,
+                   progress=not args.no_progress)
     print(md.read_text())
     print(f"written: {md}, {md.with_name('sbc.csv')}, {md.with_name('sbc_ranks.csv')}, {md.with_name('sbc_ecdf.png')}")
     return 0

@@ -16,14 +16,6 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-# JAX's persistent compilation cache, where the CLI keeps it (``$CROWDGP_JAX_CACHE``, else the user
-# cache; ``off`` disables it): the many small fits of the suite retrace the same programs (a new
-# NUTS sampler per fit compiles the same step), and from an empty cache the second compile of a
-# program is a cache hit. A cached program is the same program: no result depends on it.
-from crowdgp import compile_cache  # noqa: E402
-
-compile_cache.enable()
-
 REPO = Path(__file__).resolve().parent.parent
 SHARED_SCENE = REPO.parent / "shared" / "data" / "ewap" / "seq_eth"
 
