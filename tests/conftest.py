@@ -34,3 +34,17 @@ def eth_scene(eth_dir):
     from crowdgp.scene import read_scene
 
     return read_scene(eth_dir)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _no_persistent_cache_in_this_process():
+    """The CLI turns JAX's persistent compilation cache on (``crowdgp.compile_cache.enable``);
+    called in this long-lived process it made XLA's CPU client write and load executables next to
+    hundreds of others, and full runs of the suite failed there twice (an abort inside
+    ``executable.serialize()``, then "Failed to materialize symbols"). In-process CLI calls here
+    compile as a library user's would; CLI subprocesses keep the cache (``$CROWDGP_JAX_CACHE``)."""
+    from crowdgp import compile_cache
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(compile_cache, "enable", lambda path=None: None)
+        yield
