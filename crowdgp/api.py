@@ -90,13 +90,11 @@ def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int
     t0 = time.perf_counter()
     if inference == "nuts":
         from crowdgp.inference.nuts_fit import run_nuts_fit
-        from crowdgp.models.features import pairs_by_goal, train_split
 
         config = config.replace(prior="weak")
         nf = run_nuts_fit(scene, config, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
                           seed=seed, progress=progress, workers=workers)
-        goal_data = pairs_by_goal(scene, config, train_split(scene, config.num_train).train_ids)
-        return Fit(nf.fit, nf.posterior, config, inference, scene.data_hash, goal_data, time.perf_counter() - t0)
+        return Fit(nf.fit, nf.posterior, config, inference, scene.data_hash, nf.goal_data, time.perf_counter() - t0)
     from crowdgp.inference.training import train
 
     config = config.replace(prior="flat" if inference == "ml" else "weak")

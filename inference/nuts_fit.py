@@ -79,13 +79,14 @@ class NutsFit(NamedTuple):
             no divergence" per GP, ``objective`` is NaN (no optimum).
         seconds: ``(G, 2)`` wall time of each GP's sampler (compilation included; the groups
             computed after it are in the tree's ``groups_seconds`` attribute), s.
-        wall_seconds: total wall time, s.
+        wall_seconds: total wall time, s. goal_data: the training pairs it was fitted on.
     """
 
     posterior: xr.DataTree
     fit: InteractionFit
     seconds: NDArray[np.float64]
     wall_seconds: float
+    goal_data: GoalData
 
 
 def blas_one_thread():
@@ -399,7 +400,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
         workers=workers,
     )
-    return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall)
+    return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall, goal_data)
 
 
 def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None, num_warmup: int | None = None,

@@ -33,6 +33,7 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
+from crowdgp.inference.map_fit import AXES
 from crowdgp.models.gp import Collapsed, Hyper, PairLayout, data_mean
 from crowdgp.models.gp_pointwise import collapsed_group_terms, group_rows
 from crowdgp.models.interaction import interaction_model, prior_log_density
@@ -188,8 +189,6 @@ def gp_groups(key, samples: dict, gp: GPData, *, mean_function: str, jitter: flo
             "prior": prior_ds, "prior_predictive": prior_pred, "observed_data": observed}
 
 
-AXES = ("x", "y")
-
 
 def gp_name(g: int, a: int) -> str:
     """The child tree of GP ``(g, a)`` in a posterior file: ``gp_<goal>_<axis>``."""
@@ -202,8 +201,8 @@ def gp_tree(result, mean_function: str) -> dict[str, xr.Dataset]:
     work on it as on any model), then :func:`gp_groups`."""
     squeeze = lambda ds: ds.squeeze(("goal", "axis"), drop=True)  # noqa: E731
     post = squeeze(result.posterior)
-    if mean_function != "constant" and "mean" in post:
-        post = post.drop_vars("mean") if mean_function == "zero" else post
+    if mean_function == "zero" and "mean" in post:
+        post = post.drop_vars("mean")
     out = {"posterior": post, "sample_stats": squeeze(result.stats), **result.groups}
     for ds in out.values():
         ds.attrs.update(goal=int(result.g), axis=AXES[result.a])
