@@ -11,7 +11,7 @@ after the other (tested).
 A worker gets a :class:`MethodJob` (plain data: paths, the config's JSON, names) and rebuilds
 what it needs from the files the run has already written: the scene from its folder, the MAP fit
 from ``model.nc``, the posterior from ``posterior.nc``. Processes are started with ``spawn`` (JAX
-is not fork-safe) and set up by :func:`crowdgp.compile_cache.init_worker`; each compiles its own
+is not fork-safe) and set up by :func:`crowdgp.executors.init_worker` (or a Dask cluster's workers); each compiles its own
 programs, and JAX's persistent compilation cache, when the parent has one, lets them and later runs
 share the compiled ones.
 """
@@ -156,21 +156,22 @@ def load_resource(resource: str, out: Path, posterior: str | None):
     return load_motion_posterior(posterior)
 
 
-def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepare=None,
-                **in_process) -> list[MethodResult]:
+def run_methods(jobs: Sequence[MethodJob], workers: int, *, scheduler: str | None = None, on_done=None,
+                prepare=None, **in_process) -> list[MethodResult]:
     """Every job's :class:`MethodResult`, in the order of ``jobs``.
 
     ``workers <= 1``: one after the other in this process (``in_process``: ``scene``, ``fit``,
     ``tree``, ``cache`` passed to :func:`run_method`). Otherwise a pool of ``workers`` spawned
-    processes, the costliest methods first (``Method.cost``). ``on_done(result)`` is called as
-    each finishes (progress lines).
+    processes, the costliest methods first (``Method.cost``); ``scheduler``: the workers of that
+    Dask cluster instead (:mod:`crowdgp.executors`). ``on_done(result)`` is called as each
+    finishes (progress lines).
 
     ``prepare``: what the methods that read the MAP fit need first (written to ``model.nc``),
     called once in this process; it returns more ``in_process`` arguments (``{"fit": ...}``). With
     a pool, the other methods are already running while it works (the parent is otherwise idle),
     and the fitted methods are queued after it returns; without one it runs first.
     """
-    if workers <= 1 or len(jobs) <= 1:
+    if not scheduler and (workers <= 1 or len(jobs) <= 1):
         if prepare is not None:
             in_process = {**in_process, **prepare()}
         out = []
@@ -181,19 +182,15 @@ def run_methods(jobs: Sequence[MethodJob], workers: int, *, on_done=None, prepar
         return out
     from concurrent.futures import as_completed
 
-    from crowdgp import compile_cache
+    from crowdgp.executors import open_executor
 
     order = sorted(range(len(jobs)), key=lambda i: (-method(jobs[i].name).cost, i))
     later = [i for i in order if method(jobs[i].name).reads == "fit"] if prepare is not None else []
     results: dict[int, MethodResult] = {}
-    with compile_cache.worker_pool(min(workers, len(jobs))) as pool:
+    with open_executor(min(workers, len(jobs)), scheduler) as pool:  # an error cancels queued methods
         futures = {pool.submit(run_method, jobs[i]): i for i in order if i not in later}
         if prepare is not None:
-            try:
-                prepare()
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)  # queued methods never start
-                raise
+            prepare()
             futures.update({pool.submit(run_method, jobs[i]): i for i in later})
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()

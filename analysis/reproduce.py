@@ -19,6 +19,7 @@ import numpy as np
 
 from crowdgp.atomic import atomic_path, write_text
 from crowdgp.config import Config
+from crowdgp.executors import describe
 from crowdgp.inference.predictors import DEFAULT_METHODS, RESOURCE_FILES, method, reading, with_full_bayes
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene, sha256_file
@@ -139,7 +140,8 @@ def _posterior_file(stages, cache, stage: str, label: str, what: str, target: Pa
     cache.store(stage, key, [target], sample())
 
 
-def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bool, jobs: int = 1) -> tuple:
+def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bool, jobs: int = 1,
+                scheduler: str | None = None) -> tuple:
     """NUTS posterior -> ``posterior.nc`` (sampled, reused, or copied from ``posterior``), its
     diagnostics report, the prior predictive check and MAP vs posterior side by side."""
     from crowdgp.analysis.diagnostics import diagnostics_report
@@ -153,7 +155,7 @@ def _nuts_stage(scene, config, out: Path, cache, stages, posterior, progress: bo
     target = out / "posterior.nc"
 
     def sample() -> dict:
-        nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress, workers=jobs)
+        nf = stages.run("nuts", run_nuts_fit, scene, config, progress=progress, workers=jobs, scheduler=scheduler)
         save_posterior(target, nf.posterior, config, scene.data_hash, scene.destinations_px)
         return {"wall_seconds": nf.wall_seconds, "gp_seconds": np.asarray(nf.seconds).tolist()}
 
@@ -237,7 +239,7 @@ def _motion_nuts_stage(scene: Scene, config: Config, out: Path, cache, stages, m
 def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Sequence[str] = DEFAULT_METHODS,
               protocols: Sequence[str] = ("paper", "full"), progress: bool = True, inference: str = "map",
               posterior: str | Path | None = None, resume: bool = True, jobs: int = 1,
-              motion_posterior: str | Path | None = None) -> dict:
+              scheduler: str | None = None, motion_posterior: str | Path | None = None) -> dict:
     """Run the whole study; returns the ``run.json`` content.
 
     Args:
@@ -252,6 +254,9 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         resume: reuse finished stages whose inputs are unchanged (:mod:`crowdgp.analysis.stage_cache`).
         jobs: evaluate this many methods at once in worker processes
             (:mod:`crowdgp.analysis.method_jobs`; the same outputs, byte for byte, as ``jobs=1``).
+        scheduler: the address of a Dask cluster whose workers evaluate the methods (and sample
+            the NUTS posterior) instead of local processes (:mod:`crowdgp.executors`); the same
+            outputs, byte for byte.
     """
     from crowdgp import compile_cache
     from crowdgp.analysis.evaluate import concat_predictions, concat_rows
@@ -296,7 +301,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
 
     tree, nuts_info = (None, None)
     if reading("posterior", methods):  # the methods' jobs read its hash
-        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, posterior, progress, jobs)
+        tree, nuts_info = _nuts_stage(scene, config, out, cache, stages, posterior, progress, jobs, scheduler)
     motion_info = None
     if reading("motion_posterior", methods):
         motion_info = _motion_nuts_stage(scene, config, out, cache, stages, motion_posterior, progress)
@@ -308,7 +313,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         file = RESOURCE_FILES.get(reads)
         return MethodJob(name, str(out), str(scene.source), scene.seconds_per_step, config.to_json(),
                          tuple(protocols), tuple(scenarios), {reads: hashes[reads]} if file else {},
-                         str(out / file) if file else None, resume, progress and jobs <= 1)
+                         str(out / file) if file else None, resume, progress and jobs <= 1 and not scheduler)
 
     method_jobs = [job(name) for name in methods]
 
@@ -323,7 +328,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
                 cache.reused.append(f"evaluate_{res.name}")
 
     t_eval = time.perf_counter()
-    results = run_methods(method_jobs, jobs, on_done=done, prepare=prepare, scene=scene, fit=fitted.get("fit"),
+    results = run_methods(method_jobs, jobs, scheduler=scheduler, on_done=done, prepare=prepare, scene=scene, fit=fitted.get("fit"),
                           tree=tree, cache=cache)
     fit, goal_acc = fitted["fit"], fitted["goal_acc"]
     stages.times["evaluate (all methods, wall)"] = time.perf_counter() - t_eval
@@ -372,6 +377,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         peak_memory_mib=round(max(resource.getrusage(who).ru_maxrss for who in
                                   (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024, 1),
         jobs=jobs,
+        **describe(jobs, scheduler),
         compile_cache="on" if compile_cache.active() else "off",
         scored_pairs={k: n for p in payloads.values() for k, n in p["num_pairs"].items()},
         sample_predictions=sample_counts,

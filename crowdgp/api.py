@@ -69,7 +69,7 @@ def load_scene(path: str | Path | None = None, *, config: Config | None = None):
 
 def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int | None = None,
         num_chains: int | None = None, num_warmup: int | None = None, num_samples: int | None = None,
-        workers: int = 1, progress: bool = False) -> Fit:
+        workers: int = 1, scheduler: str | None = None, progress: bool = False) -> Fit:
     """Fit the ``2G`` GPs on the first ``config.num_train`` pedestrians of ``scene``.
 
     Args:
@@ -77,7 +77,8 @@ def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int
         config: every option (default ``Config()``); the method ``ours`` of the study fits with
             :func:`crowdgp.inference.ours_predictor.ours_config` applied to it.
         seed, num_chains, num_warmup, num_samples: NUTS settings (default: the config's ``nuts_*``).
-        workers: GPs sampled at once in worker processes (NUTS).
+        workers: GPs sampled at once in worker processes (NUTS). scheduler: a Dask cluster's
+            address whose workers sample them instead (:mod:`crowdgp.executors`).
     """
     import time
 
@@ -93,7 +94,7 @@ def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int
 
         config = config.replace(prior="weak")
         nf = run_nuts_fit(scene, config, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
-                          seed=seed, progress=progress, workers=workers)
+                          seed=seed, progress=progress, workers=workers, scheduler=scheduler)
         return Fit(nf.fit, nf.posterior, config, inference, scene.data_hash, nf.goal_data, time.perf_counter() - t0)
     from crowdgp.inference.training import train
 

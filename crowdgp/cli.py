@@ -180,7 +180,8 @@ def _fit_nuts(args, scene, config) -> int:
     print(f"NUTS for {2 * scene.num_goals} GPs ({config.mean_function} mean, weak priors): {config.nuts_chains} "
           f"chains x ({config.nuts_warmup} warmup + {config.nuts_draws} draws) each, seed {config.nuts_seed}, "
           f"target acceptance {config.nuts_target_accept}", flush=True)
-    nf = api.fit(scene, inference="nuts", config=config, progress=not args.no_progress, workers=_jobs(args))
+    nf = api.fit(scene, inference="nuts", config=config, progress=not args.no_progress, workers=_jobs(args),
+                 scheduler=args.scheduler)
     out = Path(args.out if args.out not in (None, "model.nc") else "posterior.nc")
     save_posterior(out, nf.tree, config, scene.data_hash, scene.destinations_px)
     print(f"sampling time: {nf.seconds:.1f} s (compilation included); posterior written to {out}")
@@ -250,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--jobs", type=int, default=None, metavar="N",
                      help="NUTS: GPs sampled at once in worker processes (default: the CPU count, at most 4; "
                           "1: one after the other). The draws do not depend on it")
+    _scheduler_arg(fit, "NUTS: the GPs are sampled")
     fit.add_argument("--no-progress", action="store_true", help="no NUTS progress bar")
     fit.set_defaults(func=cmd_fit)
 
@@ -258,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
         _LATER_ARGS[name](p)
         p.set_defaults(func=_lazy(fn_name))
     return parser
+
+
+def _scheduler_arg(p, what: str) -> None:
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help=f"a Dask distributed scheduler (tcp://host:8786) on whose workers {what} instead of "
+                        "--jobs local processes; workers run `dask worker ADDRESS --nthreads 1` and see the "
+                        "data and --out at the same paths (docs/distributed.md). Outputs do not depend on it")
 
 
 def _lazy(dotted: str):
@@ -310,6 +319,7 @@ def _reproduce_args(p):
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="methods evaluated at once in worker processes (default: the CPU count, at most 4; "
                         "1: all in this process). Outputs do not depend on it")
+    _scheduler_arg(p, "the methods are evaluated (and, with --inference nuts, the GPs sampled)")
 
 
 def _benchmark_args(p):

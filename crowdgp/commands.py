@@ -308,7 +308,7 @@ def cmd_reproduce(args) -> int:
     run = reproduce(scene, config, args.out, methods=args.methods or DEFAULT_METHODS,
                     protocols=args.protocols, progress=not args.no_progress, inference=args.inference,
                     posterior=args.posterior, resume=not args.no_resume, jobs=jobs,
-                    motion_posterior=args.motion_posterior)
+                    scheduler=args.scheduler, motion_posterior=args.motion_posterior)
     print(f"done in {run['total_seconds']:.1f} s; table: {Path(args.out) / 'table.md'}")
     return 0
 

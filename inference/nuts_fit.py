@@ -52,6 +52,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
+from crowdgp.executors import blas_one_thread, describe, open_executor
 from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs, log_marginal
 from crowdgp.inference.posterior_groups import GPData, assemble_groups, gp_groups, gp_name, gp_tree
 from crowdgp.models.features import GoalData
@@ -87,14 +88,6 @@ class NutsFit(NamedTuple):
     seconds: NDArray[np.float64]
     wall_seconds: float
     goal_data: GoalData
-
-
-def blas_one_thread():
-    """Limit BLAS to one thread (see module docstring); loads LAPACK first so the limit sticks."""
-    from threadpoolctl import threadpool_limits
-
-    jnp.linalg.cholesky(jnp.eye(2)).block_until_ready()  # jaxlib loads scipy's OpenBLAS lazily
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def trim_one(data: Collapsed, g: int, a: int, trim: bool = True) -> Collapsed:
@@ -293,18 +286,10 @@ def _sample_gp(job: _GPJob, samplers: dict | None = None) -> _GPResult:
     return _GPResult(job.g, job.a, p, s, groups, t1 - t0, time.perf_counter() - t1)
 
 
-def _init_worker(cache_dir: str | None, single_thread: bool = False) -> None:
-    """A NUTS worker process: :func:`crowdgp.compile_cache.init_worker`, then one BLAS thread."""
-    from crowdgp import compile_cache
-
-    compile_cache.init_worker(cache_dir, single_thread)
-    blas_one_thread()  # the limit stays for the life of the worker
-
-
 def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, num_warmup: int = 1000,
              num_samples: int = 1000, target_accept: float = 0.8, max_tree_depth: int = 10,
              chain_method: str = "sequential", progress: bool = False, trim: bool = True,
-             workers: int = 1, num_prior_draws: int | None = None) -> NutsFit:
+             workers: int = 1, scheduler: str | None = None, num_prior_draws: int | None = None) -> NutsFit:
     """Sample the hyperparameter posterior of every GP with NUTS (weak priors).
 
     Args:
@@ -325,6 +310,8 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             tracing is not thread-safe. Each worker compiles its own samplers (JAX's persistent
             compilation cache, when this process has one, is shared with them). A GP's draws
             depend on its own key only, not on ``workers`` or the order (tested).
+        scheduler: the address of a Dask cluster whose workers sample the GPs instead
+            (:mod:`crowdgp.executors`; ``workers`` is then ignored). The same draws.
         num_prior_draws: draws of the ``prior`` and ``prior_predictive`` groups (default
             ``num_samples``).
     """
@@ -360,7 +347,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             print(f"goal {res.g} axis {AXES[res.a]}: {int(res.stats['diverging'].sum())} divergences, "
                   f"{res.seconds:.1f} s", flush=True)
 
-    if workers <= 1:
+    if workers <= 1 and not scheduler:
         samplers: dict = {}  # freed with this call
         with blas_one_thread():
             for job in jobs:
@@ -368,9 +355,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     else:
         from concurrent.futures import as_completed
 
-        from crowdgp import compile_cache
-
-        with compile_cache.worker_pool(min(workers, len(jobs)), _init_worker) as pool:
+        with open_executor(min(workers, len(jobs)), scheduler) as pool:
             for fut in as_completed([pool.submit(_sample_gp, job) for job in jobs]):
                 record(fut.result())
     for g in range(g_n):
@@ -398,7 +383,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         groups_seconds=np.ravel([[done[(g, a)].groups_seconds for a in range(2)] for g in range(g_n)]),
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
-        workers=workers,
+        **{k: v for k, v in describe(workers, scheduler).items()},
     )
     return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall, goal_data)
 
@@ -406,14 +391,14 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
 def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None, num_warmup: int | None = None,
                  num_samples: int | None = None, target_accept: float | None = None, seed: int | None = None,
                  chain_method: str = "sequential", progress: bool = True, trim: bool | None = None,
-                 workers: int = 1) -> NutsFit:
+                 workers: int = 1, scheduler: str | None = None) -> NutsFit:
     """The body of ``crowdgp fit --inference nuts``: the paper's training split, then :func:`fit_nuts`.
 
     Sampler settings default to the config's ``nuts_*`` fields (4 chains x (1000 + 1000), target
     acceptance 0.8, seed 0); an explicit argument overrides its field. ``trim=None``: trim each
     GP to its own grids when a chain has at least 200 iterations (cheaper gradients pay for the
     extra compilations), else one compilation for all GPs (smoke runs). ``workers``: GPs sampled
-    at once in worker processes (:func:`fit_nuts`).
+    at once in worker processes, or ``scheduler``'s Dask workers (:func:`fit_nuts`).
     """
     from crowdgp.models.features import pairs_by_goal, train_split
 
@@ -427,4 +412,4 @@ def run_nuts_fit(scene: Scene, config: Config, *, num_chains: int | None = None,
                     num_samples=pick(num_samples, config.nuts_draws),
                     target_accept=pick(target_accept, config.nuts_target_accept),
                     max_tree_depth=config.nuts_max_tree_depth, chain_method=chain_method, progress=progress,
-                    trim=trim, workers=workers)
+                    trim=trim, workers=workers, scheduler=scheduler)

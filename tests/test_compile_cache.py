@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from crowdgp import compile_cache
 from crowdgp.compile_cache import ENV, cache_dir
 
 
@@ -52,17 +51,3 @@ def test_a_process_writes_its_compiled_programs_there_or_nowhere(tmp_path, setti
     else:
         assert first == "None None"
         assert not folder.exists()
-
-
-def test_single_thread_worker_adds_the_xla_flags_once(monkeypatch):
-    """A worker sharing the cores gets one XLA compute thread; the environment's own flags stay."""
-    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/dev/null")
-    compile_cache.init_worker(None, single_thread=True)
-    compile_cache.init_worker(None, single_thread=True)
-    flags = os.environ["XLA_FLAGS"].split()
-    assert flags[0] == "--xla_dump_to=/dev/null"
-    assert sorted(flags[1:]) == sorted(compile_cache.SINGLE_THREAD_XLA_FLAGS)
-    monkeypatch.setenv("XLA_FLAGS", "")
-    compile_cache.init_worker(None)
-    assert os.environ["XLA_FLAGS"] == ""
-    assert compile_cache.workers_fill_cores(os.cpu_count() or 1)
