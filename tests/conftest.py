@@ -11,6 +11,12 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # workers share the cores: one XLA thread each
+    from crowdgp.executors import SINGLE_THREAD_XLA_FLAGS
+
+    _flags = os.environ.get("XLA_FLAGS", "").split()
+    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in SINGLE_THREAD_XLA_FLAGS if f not in _flags])
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
@@ -37,14 +43,37 @@ def eth_scene(eth_dir):
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _no_persistent_cache_in_this_process():
-    """The CLI turns JAX's persistent compilation cache on (``crowdgp.compile_cache.enable``);
-    called in this long-lived process it made XLA's CPU client write and load executables next to
-    hundreds of others, and full runs of the suite failed there twice (an abort inside
-    ``executable.serialize()``, then "Failed to materialize symbols"). In-process CLI calls here
-    compile as a library user's would; CLI subprocesses keep the cache (``$CROWDGP_JAX_CACHE``)."""
+def _one_persistent_cache():
+    """The test processes (one per pytest-xdist worker) and the CLI subprocesses share one
+    persistent compilation cache (``$CROWDGP_JAX_CACHE``, else the CLI's default folder), so a
+    program compiled by one module is loaded by the others. The CLI's own ``enable`` is a no-op
+    here: in-process CLI calls use the cache this fixture set up."""
     from crowdgp import compile_cache
 
+    compile_cache.enable()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(compile_cache, "enable", lambda path=None: None)
         yield
+
+
+def _mapped_regions() -> int:
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux
+        return 0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_code(request):
+    """Drop JAX's compiled executables after each test module. XLA's CPU client maps three memory
+    regions per executable and never unmaps them while they are cached; the whole suite compiles
+    tens of thousands in one process, past Linux's default ``vm.max_map_count`` (65530), where
+    XLA fails with "Failed to materialize symbols"."""
+    yield
+    before = _mapped_regions()
+    jax.clear_caches()
+    log = os.environ.get("CROWDGP_TEST_MAPS_LOG")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{request.module.__name__} {before} {_mapped_regions()}\n")

@@ -16,6 +16,7 @@ KEYS = {"name", "crowdgp_median_s", "crowdgp_min_s", "crowdgp_max_s", "reference
         "ratio", "target", "met"}
 
 
+@pytest.mark.slow
 def test_predict_bench_and_scaling_report(eth_scene, tmp_path):
     """The predict target on a real 11-agent crowd, a tiny scaling grid, and the files written."""
     cfg = quick_config().replace(full_frame_stride=50)

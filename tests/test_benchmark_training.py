@@ -78,6 +78,7 @@ def test_fit_time_rows(fit_study):
     assert rows[0]["distinct_grids"] <= rows[1]["distinct_grids"]
 
 
+@pytest.mark.slow
 def test_error_rows(errors, eth_scene):
     assert errors.k == 2 and errors.horizons == bt.HORIZONS and len(errors.folds) == 2
     for r in errors.rows:
@@ -105,6 +106,7 @@ def test_error_rows(errors, eth_scene):
                                                 / pooled["predictions"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_constant_velocity_matches_brute_force(errors, eth_scene):
     """The study's ADE of constant velocity in fold 1 at H = 5 (px) recomputed from the scene."""
     scene, h, hmax = eth_scene, 5, max(bt.HORIZONS)
@@ -154,6 +156,7 @@ def test_bad_stride_repeats_and_too_many_folds(eth_scene):
         bt.error_vs_training(eth_scene, CONFIG, k=100, sizes=(50,))
 
 
+@pytest.mark.slow
 def test_outputs_and_benchmark_wiring(fit_study, errors, eth_scene, tmp_path, monkeypatch):
     """``run_benchmarks(training=True)``: the JSON keys, the CSVs, the figure and the two sections
     (the study itself replaced by the fixtures' results: it is tested above)."""

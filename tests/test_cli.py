@@ -295,6 +295,43 @@ def test_reproduced_table_recomputes_from_predictions(reproduced):
     assert table_csv(table_from_file(out_dir / "predictions.csv.gz", config)) == table_csv(point_rows)
 
 
+def _reproduce_on_dask(eth_dir, out_dir, methods):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=":0", protocol="tcp") as cluster:
+        rc, _, err = run_cli(["reproduce", *TINY, "--data", eth_dir, "--out", out_dir, "--methods", *methods,
+                              "--no-progress", "--scheduler", cluster.scheduler_address])
+    assert rc == 0, err
+    run = json.loads((out_dir / "run.json").read_text())
+    assert run["executor"] == "dask" and run["scheduler"].startswith("tcp://127.0.0.1:")
+
+
+@pytest.mark.slow
+def test_reproduce_on_a_dask_cluster_gives_the_same_bytes(eth_dir, work):
+    """``--scheduler``: the methods are evaluated on a Dask cluster's workers (here two processes
+    on 127.0.0.1); the outputs are byte-identical to this process's, and ``run.json`` names the
+    executor."""
+    methods = ["constant_velocity", "social_force"]
+    _reproduce_on_dask(eth_dir, work / "tmp" / "dask-small", methods)
+    rc, _, err = run_cli(["reproduce", *TINY, "--data", eth_dir, "--out", work / "tmp" / "local-small",
+                          "--methods", *methods, "--no-progress", "--jobs", "1"])
+    assert rc == 0, err
+    for name in ("table.csv", "predictions.csv.gz", "scenarios.csv"):
+        assert (work / "tmp" / "dask-small" / name).read_bytes() == (work / "tmp" / "local-small" / name).read_bytes()
+    assert json.loads((work / "tmp" / "local-small" / "run.json").read_text())["executor"] == "process"
+
+
+@pytest.mark.slow
+def test_reproduce_of_a_fitted_method_on_a_dask_cluster_gives_the_same_bytes(reproduced, eth_dir, work):
+    """The same with ``ours``, whose workers read ``model.nc`` from the shared folder, against the
+    local pool's run."""
+    first_dir, _ = reproduced
+    out_dir = work / "tmp" / "dask"
+    _reproduce_on_dask(eth_dir, out_dir, ["ours", "constant_velocity"])
+    for name in ("table.csv", "predictions.csv.gz", "samples.nc", "scenarios.csv"):
+        assert (out_dir / name).read_bytes() == (first_dir / name).read_bytes(), name
+
+
 # --- faults mid-run, resume, byte-identical reruns -----------------------------------------------
 
 
@@ -346,17 +383,43 @@ def test_killed_reproduce_leaves_whole_files_and_resumes_byte_identical(reproduc
 # --- reproduce --inference nuts: crowdgp's full-Bayes twin ----------------------------------------
 
 
-def test_reproduce_nuts_evaluates_crowdgp_nuts_and_reads_its_posterior_back(fitted, eth_dir, work):
-    """``--inference nuts`` with ``crowdgp`` (and not ``ours``) samples only the motion prior's
-    posterior (the quick config's 2 chains x (50 + 50)), evaluates ``crowdgp_nuts`` beside
-    ``crowdgp`` with sample-based rows, and a second run that is given the file predicts the same."""
-    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
-
-    out_dir = work / "tmp" / "rn"
-    base = ["reproduce", *TINY, "--data", eth_dir, "--methods", "crowdgp", "crowdgp_cal", "constant_velocity",
+def _reproduce_nuts(eth_dir, out_dir, methods, *settings):
+    base = ["reproduce", *TINY, *settings, "--data", eth_dir, "--methods", *methods,
             "--inference", "nuts", "--no-progress", "--jobs", "1", "--protocols", "full"]
     rc, _, err = run_cli([*base, "--out", out_dir])
     assert rc == 0, err
+    return base
+
+
+@pytest.mark.slow
+def test_reproduce_nuts_evaluates_crowdgp_nuts(eth_dir, work):
+    """``--inference nuts`` with ``crowdgp`` (and not ``ours``) samples only the motion prior's
+    posterior (one chain of 15 + 15 here) and evaluates ``crowdgp_nuts`` beside ``crowdgp`` with
+    sample-based rows."""
+    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
+
+    out_dir = work / "tmp" / "rn-small"
+    _reproduce_nuts(eth_dir, out_dir, ["crowdgp", "constant_velocity"], "--set", "full_frame_stride=400",
+                    "--set", "nuts_chains=1", "--set", "nuts_warmup=15", "--set", "nuts_draws=15")
+    tree = load_motion_posterior(out_dir / "motion_posterior.nc")
+    assert tree["posterior"].sizes["chain"] == 1 and tree["posterior"].sizes["draw"] == 15
+    assert 0 < tree.attrs["likelihood_scale"] < 1  # the composite likelihood counts windows many times
+    assert not (out_dir / "posterior.nc").exists()  # ours was not asked for: no ours_nuts
+    assert "Likelihood power w" in (out_dir / "motion_posterior_summary.md").read_text()
+    run = json.loads((out_dir / "run.json").read_text())
+    assert run["methods"] == ["crowdgp", "constant_velocity", "crowdgp_nuts"]
+    rows = {(r.method, r.metric) for r in read_table_csv(out_dir / "table.csv")}
+    assert {("crowdgp_nuts", "ade"), ("crowdgp_nuts", "coverage_90"), ("crowdgp_nuts", "nll")} <= rows
+
+
+@pytest.mark.slow
+def test_reproduce_nuts_evaluates_the_recalibrated_twins_and_reads_its_posterior_back(eth_dir, work):
+    """With ``crowdgp_cal`` too, ``crowdgp_nuts_cal`` joins; a second run that is given the
+    motion posterior file predicts the same, and files of another scene or inference are refused."""
+    from crowdgp.inference.motion_gp.prior_nuts import load_motion_posterior
+
+    out_dir = work / "tmp" / "rn"
+    base = _reproduce_nuts(eth_dir, out_dir, ["crowdgp", "crowdgp_cal", "constant_velocity"])
     tree = load_motion_posterior(out_dir / "motion_posterior.nc")
     assert tree["posterior"].sizes["chain"] == TINY_CONFIG.nuts_chains
     assert tree["posterior"].sizes["draw"] == TINY_CONFIG.nuts_draws

@@ -283,6 +283,7 @@ def test_buckets_avoid_recompiling(toy_scene):
     assert igp_predict_horizons._cache_size() == size
 
 
+@pytest.mark.slow
 def test_all_horizons_in_one_call_equal_one_call_per_horizon(toy_scene):
     """igp_predict_horizons (shared goals, factorisation, leading blocks) = igp_predict per H."""
     crowd = observe_crowd(toy_scene, 42)

@@ -265,6 +265,7 @@ def test_predictor_with_draws(posterior):
                           motion_draws=draws)
 
 
+@pytest.mark.slow
 def test_curvature_adjustment_gives_the_sandwich_curvature(windows, map_fit):
     """The adjusted log-likelihood ``l_c(theta* + C (theta - theta*))`` curves like ``H J^-1 H`` on
     the informed directions (by automatic differentiation through :func:`curvature_map`), and
@@ -292,6 +293,7 @@ def test_curvature_adjustment_gives_the_sandwich_curvature(windows, map_fit):
                                    atol=1e-8 * np.abs(adj.hessian).max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("adjustment", ["curvature"])  # "none" differs only by w = 1 (~25 s more)
 def test_curvature_adjusted_nuts_runs(windows, map_fit, adjustment):
     post = rmn.fit_motion_nuts(windows, map_fit, key=jax.random.key(1), num_chains=1, num_warmup=20,

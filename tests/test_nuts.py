@@ -60,6 +60,7 @@ def test_nuts_recovers_known_hyperparameters(synthetic):
     assert np.all(np.isfinite(summ["sigma_n"].sel(summary="ess_bulk").values))
 
 
+@pytest.mark.slow
 def test_draws_do_not_depend_on_worker_processes():
     """Each GP's sampler runs on its own key (fold_in of the GP's index): in this process or in
     two workers, the same draws bit for bit (two GPs here, one per axis)."""

@@ -138,6 +138,7 @@ def test_simulate_equals_numpy_reference(crowd_scene, grid_mode, num_draws):
     assert len(np.unique(goals[:, :n])) > 1  # the goal draws are not all the same
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("samples", "num_draws"), [(100, 1), (100, 100)], ids=["S=100 K=1", "S=100 K=S"])
 def test_simulate_equals_numpy_reference_at_the_benchmark_size(tmp_path, samples, num_draws):
     """The oracle check at the benchmarked shapes (11 agents padded to 16, S >= 100, ~10 pairs and

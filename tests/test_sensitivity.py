@@ -64,9 +64,21 @@ def test_cli_smoke(eth_dir, tmp_path):
     with pytest.raises(SystemExit):
         main(["sensitivity", "--variants", "no such variant", "--out", str(out)])
 
-    # the test part, once, both protocols: the choice of the folds is named, nothing is chosen
-    rc = main(["sensitivity", "--data", str(eth_dir), "--quick", "--test", "--variants", variant,
-               "--no-progress", "--out", str(out)])
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore:goal 2 has 1 training pedestrian")
+def test_cli_smoke_of_the_test_part(eth_dir, tmp_path):
+    """``--test`` after the training folds: both protocols, the folds' choice named, nothing
+    chosen on the test part."""
+    from crowdgp.cli import main
+
+    out = tmp_path / "sens"
+    variant = list(VARIANTS)[1]
+    assert main(["sensitivity", "--data", str(eth_dir), "--quick", "--folds", "2", "--stride", "150",
+                 "--variants", variant, "--no-progress", "--out", str(out)]) == 0
+    run = json.loads((out / "run.json").read_text())
+    rc = main(["sensitivity", "--data", str(eth_dir), "--quick", "--set", "full_frame_stride=400", "--test",
+               "--variants", variant, "--no-progress", "--out", str(out)])
     assert rc == 0
     test_rows = list(csv.DictReader((out / "test.csv").open()))
     assert {r["protocol"] for r in test_rows if r["quantity"] == "ours"} == {"paper", "full"}
