@@ -66,6 +66,25 @@ def test_dask_workers_are_set_up_as_local_ones(cluster):
         assert s["chol"].tobytes() == here["chol"].tobytes()
 
 
+@pytest.mark.slow
+def test_nuts_draws_on_dask_workers_are_the_local_draws(cluster):
+    """``fit_nuts(scheduler=...)``: each GP sampled on a Dask worker, the same draws bit for bit
+    as in this process, and the posterior records the executor."""
+    import jax
+    from crowdgp.config import Config
+    from crowdgp.inference.nuts_fit import fit_nuts
+
+    from test_nuts import synthetic_goal_data
+
+    gd = synthetic_goal_data(seed=3, n=80)
+    kw = dict(key=jax.random.key(5), num_chains=1, num_warmup=30, num_samples=20)
+    here = fit_nuts(gd, Config(), workers=1, **kw).posterior
+    there = fit_nuts(gd, Config(), scheduler=cluster.scheduler_address, **kw).posterior
+    for name in here["posterior"].data_vars:
+        assert np.array_equal(here["posterior"][name].values, there["posterior"][name].values), name
+    assert there.attrs["executor"] == "dask" and here.attrs["executor"] == "process"
+
+
 def test_dask_workers_with_several_threads_are_refused():
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, host="127.0.0.1",
