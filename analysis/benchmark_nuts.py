@@ -62,7 +62,7 @@ def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200,
     from numpyro.infer import MCMC, NUTS, init_to_median
 
     from crowdgp.inference.map_fit import goal_pairs
-    from crowdgp.executors import blas_one_thread
+    from crowdgp.workers import blas_one_thread
     from crowdgp.inference.nuts_fit import gp_data, make_mcmc, run_one
     from crowdgp.models.features import pairs_by_goal, train_split
 

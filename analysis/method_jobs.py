@@ -11,9 +11,9 @@ after the other (tested).
 A worker gets a :class:`MethodJob` (plain data: paths, the config's JSON, names) and rebuilds
 what it needs from the files the run has already written: the scene from its folder, the MAP fit
 from ``model.nc``, the posterior from ``posterior.nc``. Processes are started with ``spawn`` (JAX
-is not fork-safe) and set up by :func:`crowdgp.executors.init_worker` (or a Dask cluster's workers); each compiles its own
-programs, and JAX's persistent compilation cache, when the parent has one, lets them and later runs
-share the compiled ones.
+is not fork-safe) and set up by :func:`crowdgp.workers.init_worker` (a Dask cluster's workers
+alike); each compiles its own programs, and JAX's persistent compilation cache, when the parent
+has one, lets them and later runs share the compiled ones.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ def prior_predictive(data: Collapsed, layout: PairLayout, velocity, key, *, num_
     :func:`crowdgp.models.interaction.interaction_model`, ``velocity (G, 2, n)`` the observed)."""
     from numpyro.infer import Predictive
 
-    from crowdgp.executors import blas_one_thread
+    from crowdgp.workers import blas_one_thread
 
     kwargs = {"mean_function": mean_function, "prior": "weak", "jitter": jitter}
     with blas_one_thread():

@@ -328,8 +328,8 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
                 cache.reused.append(f"evaluate_{res.name}")
 
     t_eval = time.perf_counter()
-    results = run_methods(method_jobs, jobs, scheduler=scheduler, on_done=done, prepare=prepare, scene=scene, fit=fitted.get("fit"),
-                          tree=tree, cache=cache)
+    results = run_methods(method_jobs, jobs, scheduler=scheduler, on_done=done, prepare=prepare, scene=scene,
+                          fit=fitted.get("fit"), tree=tree, cache=cache)
     fit, goal_acc = fitted["fit"], fitted["goal_acc"]
     stages.times["evaluate (all methods, wall)"] = time.perf_counter() - t_eval
     payloads = {r.name: r.payload for r in results}

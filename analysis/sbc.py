@@ -169,7 +169,7 @@ def gp_sbc(gp, *, mean_function: str = "constant", jitter: float = 1e-8, num_dat
     import jax
     import jax.numpy as jnp
 
-    from crowdgp.executors import blas_one_thread
+    from crowdgp.workers import blas_one_thread
     from crowdgp.inference.posterior_groups import prior_draws
 
     t0 = time.perf_counter()

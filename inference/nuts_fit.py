@@ -52,7 +52,8 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from crowdgp.config import Config
-from crowdgp.executors import blas_one_thread, describe, open_executor
+from crowdgp.executors import describe, open_executor
+from crowdgp.workers import blas_one_thread
 from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs, log_marginal
 from crowdgp.inference.posterior_groups import GPData, assemble_groups, gp_groups, gp_name, gp_tree
 from crowdgp.models.features import GoalData
@@ -383,7 +384,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         groups_seconds=np.ravel([[done[(g, a)].groups_seconds for a in range(2)] for g in range(g_n)]),
         num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
         target_accept=target_accept, max_tree_depth=max_tree_depth, chain_method=chain_method,
-        **{k: v for k, v in describe(workers, scheduler).items()},
+        **describe(workers, scheduler),
     )
     return NutsFit(tree, median_fit(tree, jitter=config.jitter), seconds, wall, goal_data)
 

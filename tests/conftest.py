@@ -12,10 +12,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # workers share the cores: one XLA thread each
-    from crowdgp.executors import SINGLE_THREAD_XLA_FLAGS
+    from crowdgp.workers import add_single_thread_xla_flags
 
-    _flags = os.environ.get("XLA_FLAGS", "").split()
-    os.environ["XLA_FLAGS"] = " ".join(_flags + [f for f in SINGLE_THREAD_XLA_FLAGS if f not in _flags])
+    add_single_thread_xla_flags()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -69,11 +68,12 @@ def _release_compiled_code(request):
     """Drop JAX's compiled executables after each test module. XLA's CPU client maps three memory
     regions per executable and never unmaps them while they are cached; the whole suite compiles
     tens of thousands in one process, past Linux's default ``vm.max_map_count`` (65530), where
-    XLA fails with "Failed to materialize symbols"."""
+    XLA fails with "Failed to materialize symbols". ``$CROWDGP_TEST_MAPS_LOG``: a file to which
+    each module appends its name and the mapped regions before and after."""
     yield
-    before = _mapped_regions()
-    jax.clear_caches()
     log = os.environ.get("CROWDGP_TEST_MAPS_LOG")
+    before = _mapped_regions() if log else None
+    jax.clear_caches()
     if log:
         with open(log, "a") as f:
             f.write(f"{request.module.__name__} {before} {_mapped_regions()}\n")

@@ -1,4 +1,4 @@
-"""Where stages run (:mod:`crowdgp.executors`): local worker setup, and a Dask cluster on
+"""Where stages run (:mod:`crowdgp.executors`): local worker setup (:mod:`crowdgp.workers`), and a Dask cluster on
 127.0.0.1 whose workers are set up as local ones and give the same results."""
 
 from __future__ import annotations
@@ -7,23 +7,23 @@ import os
 
 import numpy as np
 import pytest
-from crowdgp import executors
+from crowdgp import executors, workers
 from crowdgp.errors import CrowdGPError
 
 
 def test_single_thread_worker_adds_the_xla_flags_once(monkeypatch):
     """A worker sharing the cores gets one XLA compute thread; the environment's own flags stay."""
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/dev/null")
-    executors.init_worker(None, single_thread=True)
-    executors.init_worker(None, single_thread=True)
+    workers.init_worker(None, single_thread=True)
+    workers.init_worker(None, single_thread=True)
     flags = os.environ["XLA_FLAGS"].split()
     assert flags[0] == "--xla_dump_to=/dev/null"
-    assert sorted(flags[1:]) == sorted(executors.SINGLE_THREAD_XLA_FLAGS)
+    assert sorted(flags[1:]) == sorted(workers.SINGLE_THREAD_XLA_FLAGS)
     monkeypatch.setenv("XLA_FLAGS", "")
-    executors.init_worker(None)
+    workers.init_worker(None)
     assert os.environ["XLA_FLAGS"] == ""
-    assert executors.workers_fill_cores(os.cpu_count() or 1)
-    assert executors.workers_fill_cores(4, cores=4) and not executors.workers_fill_cores(3, cores=4)
+    assert workers.workers_fill_cores(os.cpu_count() or 1)
+    assert workers.workers_fill_cores(4, cores=4) and not workers.workers_fill_cores(3, cores=4)
 
 
 def test_run_json_names_the_executor():
@@ -56,7 +56,9 @@ def test_dask_workers_are_set_up_as_local_ones(cluster):
     process, in another process."""
     x = np.random.default_rng(0).normal(size=(6, 3))
     with executors.open_executor(1, cluster.scheduler_address) as ex:
-        assert isinstance(ex, executors.DaskExecutor)
+        from crowdgp.dask_executor import DaskExecutor
+
+        assert isinstance(ex, DaskExecutor)
         futures = [ex.submit(_worker_state, x) for _ in range(4)]
         states = [f.result(timeout=120) for f in futures]
     here = _worker_state(x)
@@ -96,7 +98,9 @@ def test_dask_workers_with_several_threads_are_refused():
 
 def test_an_unreachable_scheduler_is_a_clear_error(monkeypatch):
     pytest.importorskip("distributed")
-    monkeypatch.setattr(executors, "CONNECT_TIMEOUT", "2s")
+    from crowdgp import dask_executor
+
+    monkeypatch.setattr(dask_executor, "CONNECT_TIMEOUT", "2s")
     with pytest.raises(CrowdGPError, match="cannot reach the Dask scheduler at tcp://127.0.0.1:9"):
         with executors.open_executor(1, "tcp://127.0.0.1:9"):
             pass
