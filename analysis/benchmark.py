@@ -14,6 +14,10 @@ tested against its slow reference in the test suite.
 - ``reproduce``: ``crowdgp reproduce`` (MAP, both protocols, every method) end to end in a fresh
   process (imports and compilations included, no stage reused); its peak memory from ``run.json``.
   No reference (``reference`` null).
+- ``crowds``: dense crowds, N = 11-400 at 1 and 3 people per m^2
+  (:mod:`crowdgp.analysis.benchmark_crowds`): targets ``predict_n100`` and ``predict_n400``, the
+  ``crowd_scaling`` rows and slopes in ``benchmarks.json``, ``crowd_scaling.csv`` and ``.png``.
+- ``reproduce_cold``: the first of the ``reproduce`` runs (empty compilation cache) on its own.
 - Scaling (not a target): prediction time against N, S and H (:func:`prediction_scaling`), a table
   in ``benchmarks.md`` and ``prediction_scaling.png``.
 - Training-set size (not a target, ``training=True``, off by default: minutes): MAP fit time
@@ -78,7 +82,7 @@ def carried_results(previous: dict | None, results: list[dict], quick: bool) -> 
         return results
     done = {r["name"] for r in results}
     carried = [dict(r, carried_over=True) for r in previous.get("results", []) if r["name"] not in done]
-    order = {bench_name(b): i for i, b in enumerate(BENCHES)}
+    order = result_order()
     return sorted(results + carried, key=lambda r: order.get(r["name"], len(order)))
 
 
@@ -246,8 +250,8 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False, warm_runs: in
     cold, warm = runs[0], runs[1:]
     walls = [r["wall_s"] for r in warm]
     judged = median_run(warm)
-    target = "< 120 s end to end (MAP, both protocols, all methods; after compilation: compilation cache filled)"
-    return _result("reproduce", walls, None, None, target, bool(np.median(walls) < 120.0 and not quick),
+    target = "<= 100 s end to end (MAP, both protocols, all methods; after compilation: compilation cache filled)"
+    return _result("reproduce", walls, None, None, target, bool(np.median(walls) <= 100.0 and not quick),
                    peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=judged["stage_seconds"],
                    cold_cache_s=cold["wall_s"], cold_stage_seconds=cold["stage_seconds"], jobs=judged["jobs"],
                    runs=runs, quick=quick)
@@ -370,8 +374,27 @@ def _bench_predict(ctx: dict) -> dict:
     return bench_predict(ctx["scene"], ctx["config"], ctx["repeats"], ctx["fit"])
 
 
-def _bench_reproduce(ctx: dict) -> dict:
-    return bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"], warm_runs=min(3, ctx["repeats"]))
+def _bench_reproduce(ctx: dict) -> list[dict]:
+    warm = bench_reproduce(ctx["scene"], ctx["config"], quick=ctx["quick"], warm_runs=min(3, ctx["repeats"]))
+    return [warm, cold_reproduce_result(warm)]
+
+
+def cold_reproduce_result(warm: dict) -> dict:
+    """``reproduce_cold``: the first run of :func:`bench_reproduce` (a fresh clone's: empty
+    compilation cache), judged on its own against 150 s."""
+    cold = warm["runs"][0]
+    return _result("reproduce_cold", [cold["wall_s"]], None, None,
+                   "<= 150 s end to end from an empty compilation cache (the same methods)",
+                   bool(cold["wall_s"] <= 150.0 and not warm["quick"]), peak_memory_mib=cold["peak_memory_mib"],
+                   stage_seconds=cold["stage_seconds"], jobs=cold["jobs"], quick=warm["quick"])
+
+
+def _bench_crowds(ctx: dict) -> list[dict]:
+    from crowdgp.analysis.benchmark_crowds import crowd_scaling, target_results
+
+    ctx["crowd_rows"] = crowd_scaling(ctx["scene"], ctx["config"], ctx["fit"], repeats=ctx["repeats"],
+                                      quick=ctx["quick"])
+    return target_results(ctx["crowd_rows"], _result)
 
 
 def _bench_nuts(ctx: dict) -> dict:
@@ -381,8 +404,16 @@ def _bench_nuts(ctx: dict) -> dict:
 
 
 #: the targets, in order: each takes the context ``{"scene", "config", "repeats", "quick", "fit",
-#: "nuts_posterior"}``
-BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_reproduce]
+#: "nuts_posterior"}`` and returns a result or a list of them (:data:`RESULT_NAMES`)
+BENCHES = [_bench_map_fit, _bench_nuts, _bench_predict, _bench_crowds, _bench_reproduce]
+#: the results of a target that returns several, in order (the others return their own name)
+RESULT_NAMES = {"crowds": ("predict_n100", "predict_n400"), "reproduce": ("reproduce", "reproduce_cold")}
+
+
+def result_order() -> dict:
+    """Result name -> its place in :data:`BENCHES` order."""
+    names = [n for b in BENCHES for n in RESULT_NAMES.get(bench_name(b), (bench_name(b),))]
+    return {n: i for i, n in enumerate(names)}
 
 
 def bench_name(bench) -> str:
@@ -408,7 +439,10 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
     out_dir = Path(out_dir)
     ctx = {"scene": scene, "config": config, "repeats": repeats, "quick": quick,
            "fit": train(scene, config).fit, "nuts_posterior": nuts_posterior}
-    results = [bench(ctx) for bench in (BENCHES if benches is None else benches)]
+    results = []
+    for bench in BENCHES if benches is None else benches:
+        out = bench(ctx)
+        results += out if isinstance(out, list) else [out]
     previous_file = out_dir / "benchmarks.json"
     previous = json.loads(previous_file.read_text()) if previous_file.exists() else None
     if benches is not None:  # --only: keep the other targets of the file this run updates
@@ -417,8 +451,16 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         scale_rows = prediction_scaling(scene, config, ctx["fit"], repeats, quick=quick, grid=scaling_grid)
     else:  # --no-scaling: keep the study of the file this run updates
         scale_rows = carried_scaling(previous, quick)
+    crowd_rows = ctx.get("crowd_rows")
+    if crowd_rows is None and previous and bool(previous.get("quick")) == bool(quick):
+        crowd_rows = [dict(r, carried_over=True) for r in previous.get("crowd_scaling", [])]
     report = {"machine": machine(), "versions": package_versions(), "repeats": repeats,
-              "quick": quick, "results": results, "prediction_scaling": scale_rows}
+              "quick": quick, "results": results, "prediction_scaling": scale_rows,
+              "crowd_scaling": crowd_rows or []}
+    if crowd_rows:
+        from crowdgp.analysis.benchmark_crowds import slopes
+
+        report["crowd_scaling_slopes"] = slopes(crowd_rows)
     if training:
         from crowdgp.analysis.benchmark_training import training_study
 
@@ -501,6 +543,15 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                          f"{1e3 * r['median_s']:.3g} [{1e3 * r['min_s']:.3g}, {1e3 * r['max_s']:.3g}] | "
                          f"{r['first_call_s']:.2f} |")
         lines += ["", "![prediction scaling](prediction_scaling.png)"]
+    if crowd_rows:
+        from crowdgp.analysis.benchmark_crowds import crowd_markdown, write_crowd_outputs
+
+        if not any(r.get("carried_over") for r in crowd_rows):
+            write_crowd_outputs(out_dir, crowd_rows)
+            lines += [""] + crowd_markdown(crowd_rows)
+        else:
+            lines += ["", "Dense crowds: not measured in this run (--only): carried over from the earlier run "
+                      "of this file."] + crowd_markdown(crowd_rows)[1:]
     if training:
         from crowdgp.analysis.benchmark_training import training_markdown, write_training_outputs
 

@@ -328,7 +328,7 @@ def _benchmark_args(p):
     p.add_argument("--nuts-posterior", metavar="FILE", help="full NUTS run of `crowdgp fit --inference nuts` "
                                                           "whose sampling time and diagnostics the nuts target reads "
                                                           "(default: sample it now, tens of minutes)")
-    p.add_argument("--only", nargs="+", choices=("map_fit", "nuts", "predict", "reproduce"),
+    p.add_argument("--only", nargs="+", choices=("map_fit", "nuts", "predict", "crowds", "reproduce"),
                    help="run only these targets (default: all)")
     p.add_argument("--no-scaling", action="store_true", help="skip the prediction scaling study")
     p.add_argument("--training-scaling", action="store_true",

@@ -22,7 +22,7 @@ from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import crowd_features
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.inference.predictors import Prediction, register
-from crowdgp.inference.rollout import simulate
+from crowdgp.inference.rollout import simulate_exact
 from crowdgp.inference.training import train
 from crowdgp.models.features import Split
 from crowdgp.numerics import require_x64
@@ -52,13 +52,17 @@ class OursPredictor:
         name: the method's name in tables.
         hyper_draws: optional hyperparameters with a leading draw axis (full Bayes); default the
             MAP point of ``fit`` (one draw).
+        neighbours: the rollout's first neighbour-table capacity (``None``: sized from the
+            crowd, :func:`~crowdgp.inference.rollout.initial_capacity`; ``0``: grids over all
+            pairs). The samples do not depend on it.
     """
 
     horizon_independent = True  # the first H steps of a rollout do not depend on the horizon
 
     def __init__(self, fit: InteractionFit, config: Config, *, grid_mode: str = "mean",
-                 name: str = PAPER_METHOD, hyper_draws=None):
+                 name: str = PAPER_METHOD, hyper_draws=None, neighbours: int | None = None):
         require_x64()
+        self.neighbours = neighbours
         self.fit = fit
         self.config = config
         self.grid_mode = grid_mode
@@ -71,10 +75,11 @@ class OursPredictor:
         feats = crowd_features(crowd, c.grid_size, c.window_px, max_pairs=c.max_pairs)
         # the simulator reads the collapsed pairs only: the raw ones stay out of its signature
         slim = feats._replace(pair_grids=None, pair_velocities=None, pair_mask=None)
-        out = simulate(
+        out = simulate_exact(
             self.hyper, slim, key, self.train,
             horizon=horizon, num_samples=c.num_samples, grid_mode=self.grid_mode,
             grid_size=c.grid_size, window_px=c.window_px, jitter=c.jitter, min_pairs=c.min_pairs_for_goal,
+            neighbours=self.neighbours,
         )
         return feats, out
 

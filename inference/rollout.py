@@ -54,7 +54,8 @@ from crowdgp.models.gp import (
     predict_one,
     within_group_log_density,
 )
-from crowdgp.models.grids import frame_grids, mean_frame_grids
+from crowdgp.models.grids import frame_grids, frame_grids_local, mean_frame_grids, mean_frame_grids_local
+from crowdgp.models.neighbours import run_complete, starting_capacity
 from crowdgp.models.kernels import se_ard_from_squared_differences, se_ard_matrix, squared_differences
 
 GRID_MODES = ("mean", "per_sample", "frozen")
@@ -68,12 +69,16 @@ class Rollout(NamedTuple):
         goals: ``(S, N)`` the goal each sample drew for each agent.
         goal_posterior: ``(K, N, G)`` P(g | observed path) under each hyperparameter draw.
         used_prior: ``(N,)`` bool, too few observed pairs: the goal posterior is the prior.
+        neighbours_found: ``()`` int, the most candidates any agent had in a step's neighbour
+            table (0 when the grids count all pairs): with ``neighbours = C``, the samples are
+            exact only when this is at most ``C`` (:func:`simulate_exact` checks it).
     """
 
     samples: Array
     goals: Array
     goal_posterior: Array
     used_prior: Array
+    neighbours_found: Array
 
 
 def _axes_hyper(hyper: Hyper) -> Hyper:
@@ -228,7 +233,8 @@ def predict_shared_grid(posts: Posterior, grid: Array, own_inputs: Array | None 
 
 @functools.partial(
     jax.jit,
-    static_argnames=("horizon", "num_samples", "grid_mode", "grid_size", "window_px", "jitter", "min_pairs"),
+    static_argnames=("horizon", "num_samples", "grid_mode", "grid_size", "window_px", "jitter", "min_pairs",
+                     "neighbours"),
 )
 def simulate(
     hyper: Hyper,
@@ -243,6 +249,7 @@ def simulate(
     window_px: float = 80.0,
     jitter: float = 1e-8,
     min_pairs: int = 1,
+    neighbours: int = 0,
 ) -> Rollout:
     """Goal inference and the joint rollout of every agent (Algorithm 1).
 
@@ -252,6 +259,10 @@ def simulate(
         key: PRNG key; the same key gives identical samples.
         train: collapsed training pairs, batch ``(G, 2)``, for ``"own+train"`` conditioning.
         horizon: H steps. num_samples: S. grid_mode: ``"mean" | "per_sample" | "frozen"``.
+        neighbours: ``0``: the grids of each step count all pairs of agents; ``C > 0``: only
+            each agent's candidates in a neighbour table of ``C`` slots, rebuilt every step
+            (:mod:`crowdgp.models.neighbours`): the same samples bit for bit when
+            ``Rollout.neighbours_found <= C``, else to be discarded (:func:`simulate_exact`).
 
     Returns:
         :class:`Rollout`.
@@ -303,8 +314,18 @@ def simulate(
 
     noise_var = posts.hyper.sigma_n[draw_of_sample[:, None], agent_idx, goals] ** 2  # (S, N, 2)
 
-    def grids_of(positions):  # (S, N, 2) -> (S, N, D)
-        return jax.vmap(lambda p: frame_grids(p, feats.agent_mask, grid_size, window_px))(positions)
+    none_found = jnp.zeros((), jnp.int32)
+
+    def grids_of(positions):  # (S, N, 2) -> (S, N, D) and the table's candidates
+        if neighbours:
+            return frame_grids_local(positions, feats.agent_mask, grid_size, window_px, neighbours)
+        grids = jax.vmap(lambda p: frame_grids(p, feats.agent_mask, grid_size, window_px))(positions)
+        return grids, none_found
+
+    def mean_grid_of(positions):  # (S, N, 2) -> (N, D) and the table's candidates
+        if neighbours:
+            return mean_frame_grids_local(positions, feats.agent_mask, grid_size, window_px, neighbours)
+        return mean_frame_grids(positions, feats.agent_mask, grid_size, window_px), none_found
 
     eps = jax.random.normal(key_eps, (horizon, num_samples, n, 2), dtype=feats.current.dtype)
     pos0 = jnp.broadcast_to(feats.current, (num_samples, n, 2))
@@ -318,24 +339,57 @@ def simulate(
         scale0 = jnp.sqrt(var0 + noise_var)
 
         def step(carry, eps_h):
-            pos, grid = carry
+            pos, grid, found = carry
             new_pos = pos + (mean0 + scale0 * eps_h)
-            return (new_pos, grid), new_pos
+            return (new_pos, grid, found), new_pos
     else:
 
         def step(carry, eps_h):
-            pos, grid = carry
+            pos, grid, found = carry
             mean, var = predictive(grid)
             new_pos = pos + (mean + jnp.sqrt(var + noise_var) * eps_h)
             if grid_mode == "mean":
-                new_grid = mean_frame_grids(new_pos, feats.agent_mask, grid_size, window_px)
+                new_grid, now = mean_grid_of(new_pos)
             else:
-                new_grid = grids_of(new_pos)
-            return (new_pos, new_grid), new_pos
+                new_grid, now = grids_of(new_pos)
+            return (new_pos, new_grid, jnp.maximum(found, now)), new_pos
 
-    _, path = jax.lax.scan(step, (pos0, grid0), eps)  # (H, S, N, 2)
-    return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0])
+    (_, _, found), path = jax.lax.scan(step, (pos0, grid0, none_found), eps)  # (H, S, N, 2)
+    return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0], found)
 
+
+#: padded crowds of fewer agents count all pairs (packed words win up to 16 agents,
+#: :mod:`crowdgp.models.grids`); larger ones a neighbour table. Measured side by side (ETH fit,
+#: S = 100, H = 20, synthetic crowds at 1 and 3 per m^2): padded to 32, 26.5 / 21.4 ms with the table
+#: against 36.0 / 35.6 ms over all pairs; padded to 64, 107 / 63 ms against 131 / 122 ms. From 64
+#: on, so that ETH's crowds (at most 27 people in a frame) keep the programs they compiled before
+LOCAL_FROM = 64
+
+
+def initial_capacity(feats: CrowdFeatures, window_px: float, grid_mode: str = "mean") -> int:
+    """Neighbour-table slots to start a rollout with (``0``: all pairs):
+    :func:`~crowdgp.models.neighbours.starting_capacity` at ``t`` for the window's half side.
+    Crowds of fewer than :data:`LOCAL_FROM` padded agents, and the frozen mode, which computes
+    no grid, count all pairs."""
+    if feats.current.shape[0] < LOCAL_FROM or grid_mode == "frozen":
+        return 0
+    return starting_capacity(feats.current, feats.agent_mask, window_px / 2.0)
+
+
+def simulate_exact(hyper: Hyper, feats: CrowdFeatures, key: Array, train: Collapsed | None = None,
+                   *, neighbours: int | None = None, **options) -> Rollout:
+    """:func:`simulate` with a neighbour table that grows until it misses no one.
+
+    ``neighbours``: the table's first capacity (default :func:`initial_capacity`; ``0``: all
+    pairs). A rollout whose table overflowed (``neighbours_found > neighbours``) is discarded and
+    run again with the same key and :func:`~crowdgp.models.neighbours.capacity_for` slots, so
+    the samples are those of the all-pairs rollout, bit for bit (tested). ``options``: the
+    keyword arguments of :func:`simulate`.
+    """
+    if neighbours is None:
+        neighbours = initial_capacity(feats, options.get("window_px", 80.0), options.get("grid_mode", "mean"))
+    return run_complete(lambda c: simulate(hyper, feats, key, train, neighbours=c, **options),
+                        neighbours, feats.current.shape[0])
 
 
 def trajectory_model(feats: CrowdFeatures, train: Collapsed | None = None, *, num_goals: int, num_cells: int,

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from crowdgp.models.neighbours import NeighbourTable, neighbour_table
+
 
 def cell_of(offset: ArrayLike, grid_size: int, window_px: float) -> tuple[Array, Array]:
     """Cell ``(a, b)`` of a relative offset ``(..., 2)`` (dx, dy) in pixels, and whether inside.
@@ -232,10 +234,83 @@ def _onehot_counts(offset: Array, valid: Array, grid_size: int, window_px: float
     return counts.reshape(k, grid_size * grid_size)
 
 
+def local_counts(positions: ArrayLike, table: NeighbourTable, grid_size: int,
+                 window_px: float) -> Array:
+    """Per-sample cell counts of every agent over its candidates only: ``(S, K, 2)`` pixels and a
+    :class:`~crowdgp.models.neighbours.NeighbourTable` of ``C`` slots -> ``(K, S, M*M)`` int32.
+
+    The same integers as counting over all pairs (eq. 2, half-open cells; the offsets and the
+    cell test are the same floating-point operations), whenever the table is complete. The
+    candidates are visited one slot at a time (a scan over ``C``): each visit gathers one whole
+    row ``(S, 2)`` per agent and adds ``1 << (bits * a)`` into the word of the cell's row ``b``,
+    ``bits = bit_length(C)`` (no field can carry: a sample has at most ``C`` candidates). Where a
+    row's ``M`` fields do not fit a word (``M * bits > 64``) the cells are counted one-hot in
+    int32. At S = 100, 512 agents at 1 per m^2, 64 slots: 28.7 ms per step (one word per cell
+    row), 32.8 ms with ``64 // bits`` cells a word, 40.6 ms one-hot in int32; all pairs 264 ms.
+    """
+    positions = jnp.asarray(positions)
+    by_agent = jnp.swapaxes(positions, 0, 1)  # (K, S, 2): a candidate's samples are one row
+    k, num_samples = by_agent.shape[:2]
+    capacity = table.index.shape[1]
+    word = _word()
+    bits = _field_bits(capacity)
+    packed = grid_size * bits <= jnp.iinfo(word).bits
+    cell_px = window_px / grid_size
+    cells = jnp.arange(grid_size * grid_size, dtype=jnp.int32)
+
+    def visit(acc, slot):
+        other = by_agent[table.index[:, slot]]  # (K, S, 2)
+        ab = jnp.floor((other - by_agent + window_px / 2.0) / cell_px)
+        a, b = ab[..., 0], ab[..., 1]
+        inside = table.ok[:, slot, None] & (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
+        if not packed:
+            cell = jnp.where(inside, a + grid_size * b, -1.0).astype(jnp.int32)
+            return acc + (cell[..., None] == cells).astype(jnp.int32), None
+        shift = (bits * jnp.where(inside, a, 0.0)).astype(word)
+        one = jnp.where(inside, jnp.ones((), word), jnp.zeros((), word)) << shift
+        return tuple(w + jnp.where(b == row, one, jnp.zeros((), word)) for row, w in enumerate(acc)), None
+
+    if not packed:
+        acc, _ = jax.lax.scan(visit, jnp.zeros((k, num_samples, cells.size), jnp.int32), jnp.arange(capacity))
+        return acc
+    rows = tuple(jnp.zeros((k, num_samples), word) for _ in range(grid_size))
+    rows, _ = jax.lax.scan(visit, rows, jnp.arange(capacity))
+    words = jnp.stack(rows, axis=-1)  # (K, S, M): row b's word, field a
+    shifts = (bits * jnp.arange(grid_size)).astype(word)
+    fields = (words[..., None] >> shifts) & jnp.asarray((1 << bits) - 1, word)  # (K, S, b, a)
+    return fields.reshape(k, num_samples, grid_size * grid_size).astype(jnp.int32)  # a + M b
+
+
+def mean_frame_grids_local(positions: ArrayLike, present: ArrayLike, grid_size: int,
+                           window_px: float, capacity: int) -> tuple[Array, Array]:
+    """:func:`mean_frame_grids` over a neighbour table of ``capacity`` slots: ``(S, K, 2)``,
+    ``(K,)`` -> ``(K, M*M)`` and the table's ``found`` (the result is exact, and equal to
+    :func:`mean_frame_grids` bit for bit, only when ``found <= capacity``; see
+    :mod:`crowdgp.models.neighbours`)."""
+    positions = jnp.asarray(positions)
+    table = neighbour_table(positions, present, window_px / 2.0, capacity)
+    counts = jnp.sum(local_counts(positions, table, grid_size, window_px), axis=1)  # (K, M*M)
+    return counts.astype(positions.dtype) / positions.shape[0], table.found
+
+
+def frame_grids_local(positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float,
+                      capacity: int) -> tuple[Array, Array]:
+    """Each sample's own grids over a neighbour table: ``(S, K, 2)``, ``(K,)`` -> ``(S, K, M*M)``
+    (as :func:`frame_grids` per sample) and the table's ``found``."""
+    positions = jnp.asarray(positions)
+    table = neighbour_table(positions, present, window_px / 2.0, capacity)
+    counts = local_counts(positions, table, grid_size, window_px)
+    return jnp.swapaxes(counts, 0, 1).astype(positions.dtype), table.found
+
+
 @functools.partial(jax.jit, static_argnames=("grid_size", "window_px"))
 def scene_grids(positions: ArrayLike, present: ArrayLike, grid_size: int, window_px: float) -> Array:
     """Grids of every agent at every frame: ``(F, P, 2)``, ``(F, P)`` -> ``(F, P, M*M)``."""
     return jax.vmap(lambda x, m: frame_grids(x, m, grid_size, window_px))(positions, present)
+
+
+#: frames of at least this many agents are counted over neighbours in the NumPy twin
+NUMPY_LOCAL_FROM = 64
 
 
 def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
@@ -243,12 +318,16 @@ def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
 
     Used for observed (variable-shape) data, where a jitted function would recompile for every
     crowd size. Args: positions ``(..., K, 2)`` pixels; present ``(..., K)`` bool. Returns
-    ``(..., K, M*M)`` float counts; identical to the JAX version (tested).
+    ``(..., K, M*M)`` float counts; identical to the JAX version (tested). Frames of at least
+    :data:`NUMPY_LOCAL_FROM` agents count each agent's neighbours only
+    (:func:`_numpy_counts_local`, the same counts), smaller ones every pair.
     """
     import numpy as np
 
     positions = np.asarray(positions, dtype=np.float64)
-    present = np.asarray(present, dtype=bool)
+    present = np.broadcast_to(np.asarray(present, dtype=bool), positions.shape[:-1])
+    if positions.shape[-2] >= NUMPY_LOCAL_FROM:
+        return _numpy_counts_local(positions, present, grid_size, window_px)
     cell = window_px / grid_size
     with np.errstate(invalid="ignore"):  # NaN and inf - inf offsets
         offset = positions[..., None, :, :] - positions[..., :, None, :]  # (..., K_ego, K_other, 2)
@@ -265,3 +344,44 @@ def frame_grids_numpy(positions, present, grid_size: int, window_px: float):
     index = (ego_row * cells + a + grid_size * b)[valid].astype(np.int64)
     counts = np.bincount(index, minlength=rows * cells)
     return counts.reshape(valid.shape[:-1] + (cells,)).astype(np.float64)
+
+
+def _numpy_counts_local(positions, present, grid_size: int, window_px: float):
+    """:func:`frame_grids_numpy` over each agent's neighbours: per frame, the agents sorted by
+    x, each ego's candidates are the run whose x is within ``W / 2`` (widened by a relative
+    ``1e-6``: a superset), found by binary search; the cell test is then the all-pairs one on
+    the same offsets. Work grows with the candidates, not with ``K^2``."""
+    import numpy as np
+
+    lead = positions.shape[:-2]
+    k = positions.shape[-2]
+    frames = int(np.prod(lead)) if lead else 1
+    pos = positions.reshape(frames * k, 2)
+    ok = present.reshape(frames * k) & np.all(np.isfinite(pos), axis=-1)
+    cells = grid_size * grid_size
+    counts = np.zeros(frames * k * cells, dtype=np.int64)
+    real = np.flatnonzero(ok)  # flat (frame, agent) rows of present, finite agents
+    if real.size:
+        frame = real // k
+        x = pos[real, 0]
+        # one key for all frames: frame-major, x within; frames far enough apart that no run spills
+        span = float(np.max(x) - np.min(x)) + 4.0 * window_px + 1.0
+        key = frame * span + (x - np.min(x))
+        order = np.argsort(key, kind="stable")
+        sorted_key, sorted_row = key[order], real[order]
+        reach = window_px / 2.0 * (1.0 + 1e-6) + 1e-12 * (np.abs(key) + span)
+        lo = np.searchsorted(sorted_key, key - reach, side="left")
+        hi = np.searchsorted(sorted_key, key + reach, side="right")
+        size = hi - lo
+        ego = np.repeat(real, size)
+        at = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size) + np.repeat(lo, size)
+        other = sorted_row[at]
+        keep = other != ego
+        ego, other = ego[keep], other[keep]
+        offset = pos[other] - pos[ego]
+        ab = np.floor((offset + window_px / 2.0) / (window_px / grid_size))
+        a, b = ab[:, 0], ab[:, 1]
+        inside = (a >= 0) & (a < grid_size) & (b >= 0) & (b < grid_size)
+        index = (ego[inside] * cells + a[inside] + grid_size * b[inside]).astype(np.int64)
+        counts = np.bincount(index, minlength=frames * k * cells)
+    return counts.reshape(lead + (k, cells)).astype(np.float64)

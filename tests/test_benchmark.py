@@ -67,7 +67,10 @@ def test_benchmark_quick_cli(eth_dir, tmp_path):
                  "--set", "full_frame_stride=200"]) == 0
     report = json.loads((tmp_path / "benchmarks.json").read_text())
     names = [r["name"] for r in report["results"]]
-    assert names == ["map_fit", "nuts", "predict", "reproduce"]
+    # quick: the crowd study stops at N = 50, so it judges no target
+    assert names == ["map_fit", "nuts", "predict", "reproduce", "reproduce_cold"]
+    assert [r["N"] for r in report["crowd_scaling"]] == [11, 50]
+    assert all(r["same_samples_as_all_pairs"] for r in report["crowd_scaling"])
     nuts = report["results"][1]
     assert nuts["ratio"] > 0 and nuts["full_run"]["num_chains"] == 2 and nuts["met"] is False
     ess = nuts["ess_per_second"]  # judged on the full run's own GP against the dense short run
@@ -123,10 +126,11 @@ def test_benchmark_cli_smoke_one_target(eth_dir, tmp_path):
 def test_only_carries_the_other_targets_of_the_file_it_updates():
     from crowdgp.analysis.benchmark import carried_results
 
-    old = {"quick": False, "results": [{"name": n, "met": False} for n in ("map_fit", "nuts", "predict", "reproduce")]}
+    every = ("map_fit", "nuts", "predict", "predict_n100", "predict_n400", "reproduce", "reproduce_cold")
+    old = {"quick": False, "results": [{"name": n, "met": False} for n in every[::-1]]}
     new = [{"name": "predict", "met": True}]
     out = carried_results(old, new, quick=False)
-    assert [r["name"] for r in out] == ["map_fit", "nuts", "predict", "reproduce"]
+    assert [r["name"] for r in out] == list(every)
     assert out[2] == new[0] and "carried_over" not in out[2]
     assert all(r["carried_over"] for i, r in enumerate(out) if i != 2)
     assert carried_results(old, new, quick=True) == new  # a quick run never mixes with a full one

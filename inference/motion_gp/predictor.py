@@ -18,6 +18,7 @@ from crowdgp.inference.predictors import Prediction, register
 from crowdgp.inference.motion_gp.correction_fit import ResidualFit, fit_on
 from crowdgp.inference.motion_gp.prior_fit import MotionFit, fit_motion, motion_windows
 from crowdgp.inference.motion_gp.rollout import (
+    initial_capacity,
     motion_features,
     residual_features,
     simulate_motion,
@@ -27,6 +28,7 @@ from crowdgp.inference.motion_gp.rollout import (
 from crowdgp.models.features import Split
 from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams
+from crowdgp.models.neighbours import run_complete
 from crowdgp.scene import Scene
 
 #: stride of the motion prior's training windows (every 2nd step: overlapping windows carry
@@ -76,10 +78,13 @@ class MotionGPPredictor:
         if self.opts.motion:
             mfeats = motion_features(crowd, self.opts, feats.current.shape[0])
             gp = self.fit.predictor if (self.fit is not None and self.opts.gp_gain > 0) else None
+            start = initial_capacity(feats, self.config.window_px) if gp is not None else 0
             if self.motion_draws is None:
-                out = simulate_motion(self.motion.params, gp, feats, mfeats, key, **kw)
+                run = lambda c: simulate_motion(self.motion.params, gp, feats, mfeats, key, neighbours=c, **kw)  # noqa: E731
             else:
-                out = simulate_motion_draws(self.motion_draws, gp, feats, mfeats, key, **kw)
+                run = lambda c: simulate_motion_draws(self.motion_draws, gp, feats, mfeats, key,  # noqa: E731
+                                                      neighbours=c, **kw)
+            out = run_complete(run, start, feats.current.shape[0])
         else:
             out = simulate_residual(self.fit.predictor, feats, key, **kw)
         return feats, out

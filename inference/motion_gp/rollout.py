@@ -54,6 +54,7 @@ from crowdgp.models.motion_gp.correction import (
 )
 from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams, filter_history
+from crowdgp.models.neighbours import neighbour_table, starting_capacity
 
 
 class ResidualFeatures(NamedTuple):
@@ -133,11 +134,14 @@ def residual_features(crowd: Crowd, opts: MotionGPOptions, min_agents: int = 4) 
 
 
 class ResidualRollout(NamedTuple):
-    """``samples (S, H, N, 2)`` px; ``goals (S, N)``; ``goal_posterior (N, G)`` (padded ``N``)."""
+    """``samples (S, H, N, 2)`` px; ``goals (S, N)``; ``goal_posterior (N, G)`` (padded ``N``);
+    ``neighbours_found ()``: the most candidates of a step's neighbour table (0: all pairs; see
+    :func:`simulate_motion`)."""
 
     samples: Array
     goals: Array
     goal_posterior: Array
+    neighbours_found: Array | None = None
 
 
 def _log_normal(y, mu, var):
@@ -224,6 +228,19 @@ def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *
 
 # --- the motion-prior rollout (MotionGPOptions.motion) -------------------------------------------
 
+#: padded crowds of fewer agents count all pairs in the heading-frame grids; larger ones a
+#: neighbour table (the threshold of :data:`crowdgp.inference.rollout.LOCAL_FROM`)
+LOCAL_FROM = 64
+
+
+def initial_capacity(feats: ResidualFeatures, window_px: float) -> int:
+    """Neighbour-table slots to start :func:`simulate_motion` with (``0``: all pairs), for the
+    rotated window's reach ``W / sqrt(2)``."""
+    if feats.current.shape[0] < LOCAL_FROM:
+        return 0
+    return starting_capacity(feats.current, feats.agent_mask, window_px / np.sqrt(2.0))
+
+
 
 class MotionFeatures(NamedTuple):
     """Per padded agent: t-frame ``h0``, ``n0`` ``(N, 2)``; filter input ``hist (N, L, 2)``,
@@ -261,11 +278,12 @@ def antithetic_normal(key: Array, shape: tuple, dtype) -> Array:
     return jnp.concatenate([eps, -eps])[: shape[0]]
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
+@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px",
+                                             "neighbours"))
 def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
                     mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
                     opts: MotionGPOptions, grid_size: int = 4,
-                    window_px: float = 80.0) -> ResidualRollout:
+                    window_px: float = 80.0, neighbours: int = 0) -> ResidualRollout:
     """Joint rollout with the motion prior and the GP correction (Algorithm 1 with this model).
 
     Each agent's state ``(p, u, d)`` per axis of its ``t``-frame is drawn from the filtered
@@ -276,6 +294,11 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     ``p + e`` (observation noise). Normals are antithetic over samples, so with ``beta = 0`` the
     sample mean is the closed-form predictive mean. Goals are drawn once per sample from the
     GP's goal posterior (uniform without the GP or the goal input).
+
+    ``neighbours``: ``0``, each heading-frame grid counts every other agent; ``C > 0``, only the
+    candidates of a neighbour table of ``C`` slots rebuilt every step, for a window that may be
+    rotated (half-width ``W / sqrt(2)``, :mod:`crowdgp.models.neighbours`): the same samples bit
+    for bit when ``neighbours_found <= C`` (:func:`~crowdgp.models.neighbours.run_complete`).
     """
     n = feats.current.shape[0]
     key_goal, key_init, key_step = jax.random.split(key, 3)
@@ -310,42 +333,52 @@ def simulate_motion(motion: MotionParams, pred: DTCPredictor | None, feats: Resi
     # the 15 others of 16 padded agents are counted in packed words (grids.neighbour_counts)
     others_of = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int32)
     others_of = others_of.reshape(n, n - 1)
-    neighbours = feats.agent_mask[others_of]  # (N, N - 1): whom agent i counts
+    everyone = feats.agent_mask[others_of]  # (N, N - 1): whom agent i counts
+
+    def candidates(pos):  # (S, N, 2) -> whom each agent counts, (N, C) index and mask
+        if not neighbours:
+            return others_of, everyone, jnp.zeros((), jnp.int32)
+        table = neighbour_table(pos, feats.agent_mask, window_px / np.sqrt(2.0), neighbours)
+        return table.index, table.ok, table.found
 
     def correction(pos, vel, gp):  # (S, N, 2) image -> (S, N, 2) t-frame, whole arrays
         # (a vmap over samples and agents of the one-agent functions is 40x slower on XLA CPU:
         # 280 vs 7 ms per rollout of N = 10 padded to 16, S = 100, H = 20)
         h, nn = heading(vel, opts.heading_frame)
-        others = pos[:, others_of]  # (S, N, N - 1, 2)
-        grid = heading_grid(pos, h, nn, others, neighbours, grid_size, window_px)
+        index, counted, found = candidates(pos)
+        others = pos[:, index]  # (S, N, C, 2)
+        grid = heading_grid(pos, h, nn, others, counted, grid_size, window_px)
         x = assemble_input(grid, pos, vel, gp, h, nn, opts)  # (S, N, D)
         mu = dtc_predict(pred, x.reshape(-1, x.shape[-1]))[0].reshape(pos.shape)  # jit drops the variance
         c = mu[..., :1] * h + mu[..., 1:] * nn
-        return jnp.stack([jnp.sum(c * h0, axis=-1), jnp.sum(c * n0, axis=-1)], axis=-1)
+        return jnp.stack([jnp.sum(c * h0, axis=-1), jnp.sum(c * n0, axis=-1)], axis=-1), found
 
-    def step(state, eps):  # state (S, N, 2, 3); eps (3, S, N, 2)
+    def step(carry, eps):  # state (S, N, 2, 3); eps (3, S, N, 2)
+        state, most = carry
         p, u, d = state[..., 0], state[..., 1], state[..., 2]
         if use_gp:
-            c = correction(origin + to_image(p), to_image(u + d), goal_px)
+            c, found = correction(origin + to_image(p), to_image(u + d), goal_px)
+            most = jnp.maximum(most, found)
         else:
             c = jnp.zeros_like(p)
         u = u + sd_u * eps[0]
         d = phi * d + sd_d * eps[1] + opts.gp_gain * c
         p = p + u + d
         y = origin + to_image(p + sd_r * eps[2])
-        return jnp.stack([p, u, d], axis=-1), y
+        return (jnp.stack([p, u, d], axis=-1), most), y
 
     eps = antithetic_normal(key_step, (num_samples, horizon, 3, n, 2), dt)
     eps = jnp.moveaxis(eps, 0, 2)  # (H, 3, S, N, 2)
-    _, path = jax.lax.scan(step, state0, eps)
-    return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post)
+    (_, most), path = jax.lax.scan(step, (state0, jnp.zeros((), jnp.int32)), eps)
+    return ResidualRollout(jnp.swapaxes(path, 0, 1), goals, post, most)
 
 
-@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px"))
+@functools.partial(jax.jit, static_argnames=("horizon", "num_samples", "opts", "grid_size", "window_px",
+                                             "neighbours"))
 def simulate_motion_draws(draws: MotionParams, pred: DTCPredictor | None, feats: ResidualFeatures,
                           mfeats: MotionFeatures, key: Array, *, horizon: int, num_samples: int,
                           opts: MotionGPOptions, grid_size: int = 4,
-                          window_px: float = 80.0) -> ResidualRollout:
+                          window_px: float = 80.0, neighbours: int = 0) -> ResidualRollout:
     """Full-Bayes rollout: :func:`simulate_motion` under each of ``K`` posterior draws.
 
     ``draws`` has a leading axis ``(K,)`` on every field (``(K, 2)`` per-axis parameters,
@@ -361,9 +394,10 @@ def simulate_motion_draws(draws: MotionParams, pred: DTCPredictor | None, feats:
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(k))
     out = jax.vmap(lambda d, kk: simulate_motion(d, pred, feats, mfeats, kk, horizon=horizon,
                                                   num_samples=per, opts=opts, grid_size=grid_size,
-                                                  window_px=window_px))(draws, keys)
+                                                  window_px=window_px, neighbours=neighbours))(draws, keys)
 
     def flat(a):  # (K, per, ...) -> (S, ...)
         return a.reshape((k * per,) + a.shape[2:])[:num_samples]
 
-    return ResidualRollout(flat(out.samples), flat(out.goals), out.goal_posterior[0])
+    return ResidualRollout(flat(out.samples), flat(out.goals), out.goal_posterior[0],
+                           jnp.max(out.neighbours_found))
