@@ -246,13 +246,15 @@ def bench_reproduce(scene, config: Config, *, quick: bool = False, warm_runs: in
                 raise RuntimeError(f"crowdgp reproduce failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
             run = json.loads((out / "run.json").read_text())
             runs.append({"compile_cache": label, "wall_s": wall, "peak_memory_mib": run.get("peak_memory_mib"),
-                         "jobs": run.get("jobs"), "stage_seconds": run.get("stage_seconds")})
+                         "jobs": run.get("jobs"), "stage_seconds": run.get("stage_seconds"),
+                         "stage_compile": run.get("stage_compile")})
     cold, warm = runs[0], runs[1:]
     walls = [r["wall_s"] for r in warm]
     judged = median_run(warm)
     target = "<= 100 s end to end (MAP, both protocols, all methods; after compilation: compilation cache filled)"
     return _result("reproduce", walls, None, None, target, bool(np.median(walls) <= 100.0 and not quick),
                    peak_memory_mib=max(r["peak_memory_mib"] or 0 for r in runs), stage_seconds=judged["stage_seconds"],
+                   stage_compile=judged.get("stage_compile"),
                    cold_cache_s=cold["wall_s"], cold_stage_seconds=cold["stage_seconds"], jobs=judged["jobs"],
                    runs=runs, quick=quick)
 
@@ -386,7 +388,20 @@ def cold_reproduce_result(warm: dict) -> dict:
     return _result("reproduce_cold", [cold["wall_s"]], None, None,
                    "<= 150 s end to end from an empty compilation cache (the same methods)",
                    bool(cold["wall_s"] <= 150.0 and not warm["quick"]), peak_memory_mib=cold["peak_memory_mib"],
-                   stage_seconds=cold["stage_seconds"], jobs=cold["jobs"], quick=warm["quick"])
+                   stage_seconds=cold["stage_seconds"], stage_compile=cold.get("stage_compile"), jobs=cold["jobs"],
+                   quick=warm["quick"])
+
+
+def compile_summary(stage_seconds: dict, stage_compile: dict | None, *, at_least_s: float = 1.0) -> str:
+    """``"evaluate igp 189 s: 120 s tracing, lowering and compiling 412 programs (30 loaded), ..."``
+    for the stages that spent ``at_least_s`` on programs."""
+    parts = []
+    for name, c in (stage_compile or {}).items():
+        spent = c["trace_s"] + c["lower_s"] + c["compile_s"]
+        if spent >= at_least_s:
+            parts.append(f"{name} {stage_seconds.get(name, float('nan')):.0f} s: {spent:.0f} s tracing, lowering "
+                         f"and compiling {c['programs']} programs ({c['cache_hits']} loaded from the cache)")
+    return "; ".join(parts)
 
 
 def _bench_crowds(ctx: dict) -> list[dict]:
@@ -520,6 +535,10 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
         if r.get("cold_stage_seconds"):
             extra.append("stages (first run, empty cache): "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in r["cold_stage_seconds"].items()))
+        if r.get("stage_compile"):
+            summary = compile_summary(r["stage_seconds"], r["stage_compile"])
+            if summary:
+                extra.append("where programs took the time: " + summary)
         if r.get("carried_over"):
             extra.append(f"not measured in this run (--only): carried over from the earlier run of this file"
                          f"{', measured ' + r['measured_utc'] if r.get('measured_utc') else ''}")

@@ -25,6 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from crowdgp.compile_time import measured
 from crowdgp.inference.predictors import build, method
 
 
@@ -65,7 +66,9 @@ class MethodResult(NamedTuple):
         (``num_pairs``, ``reused_rollout``, ``sampled``). samples_path: ``.cache/samples_<name>.nc``
         or ``None``. scores: :class:`~crowdgp.analysis.samples.SampleScores` of that file or
         ``None``. seconds: ``{"evaluate <name>": s, "sample metrics <name>": s}`` (what ran).
-        reused: ``True`` when the evaluation was read from a finished stage.
+        reused: ``True`` when the evaluation was read from a finished stage. compile: per stage
+        of ``seconds``, what it spent tracing, lowering, compiling and loading programs
+        (:func:`crowdgp.compile_time.measured`).
     """
 
     name: str
@@ -76,6 +79,7 @@ class MethodResult(NamedTuple):
     scores: object
     seconds: dict[str, float]
     reused: bool
+    compile: dict | None = None
 
 
 def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -> MethodResult:
@@ -104,6 +108,7 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
     key = cache.key(stage, method=name, protocols=list(job.protocols), **job.extra)
     payload = cache.lookup(stage, key)
     seconds: dict[str, float] = {}
+    compiled: dict[str, dict] = {}
     reused = payload is not None
     if reused:
         rows = read_predictions(rows_path)
@@ -117,10 +122,11 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
                 resources[entry.reads] = load_resource(entry.reads, out, job.posterior)
         split = train_split(scene, config.num_train)
         t0 = time.perf_counter()
-        predictor = build(name, scene, split, config, **resources)
-        collector = SampleCollector(scene, config, [name]) if entry.sampled else None
-        ev = evaluate(scene, [predictor], config, protocols=job.protocols,
-                      scenarios=list(job.scenarios) or None, progress=job.progress, sink=collector)
+        with measured() as compiled[f"evaluate {name}"]:
+            predictor = build(name, scene, split, config, **resources)
+            collector = SampleCollector(scene, config, [name]) if entry.sampled else None
+            ev = evaluate(scene, [predictor], config, protocols=job.protocols,
+                          scenarios=list(job.scenarios) or None, progress=job.progress, sink=collector)
         seconds[f"evaluate {name}"] = time.perf_counter() - t0
         rows = ev.rows
         write_predictions(rows_path, rows)
@@ -137,7 +143,7 @@ def run_method(job: MethodJob, *, scene=None, fit=None, tree=None, cache=None) -
         scores = score_samples(read_samples(samples_path), config.horizons)  # what the file holds
         seconds[f"sample metrics {name}"] = time.perf_counter() - t0
     return MethodResult(name, rows, rows_path, payload, samples_path if payload["sampled"] else None,
-                        scores, seconds, reused)
+                        scores, seconds, reused, compiled)
 
 
 def load_resource(resource: str, out: Path, posterior: str | None):

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from crowdgp.atomic import atomic_path, write_text
+from crowdgp.compile_time import measured
 from crowdgp.config import Config
 from crowdgp.executors import describe
 from crowdgp.inference.predictors import DEFAULT_METHODS, RESOURCE_FILES, method, reading, with_full_bayes
@@ -29,10 +30,13 @@ LARGE_OUTPUTS = ("predictions.csv.gz", "samples.nc", "posterior.nc", "motion_pos
 
 
 class Stages:
-    """Prints a line per stage and records its wall time (and notes such as "reused")."""
+    """Prints a line per stage and records its wall time, what it spent tracing, lowering,
+    compiling and loading programs in this process (:func:`crowdgp.compile_time.measured`), and
+    notes such as "reused"."""
 
     def __init__(self, quiet: bool = False):
         self.times: dict[str, float] = {}
+        self.compile: dict[str, dict] = {}
         self.notes: dict[str, str] = {}
         self.quiet = quiet
 
@@ -45,7 +49,8 @@ class Stages:
         if not self.quiet:
             print(f"[{len(self.times) + 1}] {name} ...", flush=True)
         t0 = time.perf_counter()
-        out = fn(*args, **kwargs)
+        with measured() as self.compile[name]:
+            out = fn(*args, **kwargs)
         self.times[name] = time.perf_counter() - t0
         if not self.quiet:
             print(f"    {name}: {self.times[name]:.1f} s", flush=True)
@@ -318,6 +323,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
     method_jobs = [job(name) for name in methods]
 
     def done(res):
+        stages.compile.update(res.compile or {})
         for stage, seconds in res.seconds.items():
             stages.times[stage] = seconds
             if progress:
@@ -371,6 +377,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         seeds={"map_seed": config.map_seed, "predict_seed": config.predict_seed, "nuts_seed": config.nuts_seed,
                "bootstrap_seed": config.bootstrap_seed},
         stage_seconds={k: round(v, 3) for k, v in stages.times.items()},
+        stage_compile=stages.compile,
         stage_notes=stages.notes,
         reused_stages=cache.reused,
         total_seconds=round(time.perf_counter() - t_start, 3),

@@ -272,6 +272,11 @@ def test_reproduce_writes_every_file(reproduced, fit_calls, eth_scene):
     assert {"fit", "evaluate ours", "evaluate constant_velocity", "table", "sample metrics ours",
             "evaluate (all methods, wall)"} <= set(run["stage_seconds"])
     assert run["jobs"] == 2
+    # compile time per stage, the method stages' from their worker processes
+    assert {"fit", "evaluate ours", "evaluate constant_velocity"} <= set(run["stage_compile"])
+    ours = run["stage_compile"]["evaluate ours"]
+    assert ours["programs"] >= 1 and ours["compile_s"] >= ours["cache_load_s"] >= 0
+    assert run["stage_compile"]["evaluate constant_velocity"]["programs"] < ours["programs"]
     for key in ("seeds", "packages", "reused_stages", "sample_predictions"):
         assert key in run, key
     # figures named relative to the folder, so run.json stays true when it is moved or committed
