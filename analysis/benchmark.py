@@ -388,7 +388,7 @@ def cold_reproduce_result(warm: dict) -> dict:
     return _result("reproduce_cold", [cold["wall_s"]], None, None,
                    "<= 150 s end to end from an empty compilation cache (the same methods)",
                    bool(cold["wall_s"] <= 150.0 and not warm["quick"]), peak_memory_mib=cold["peak_memory_mib"],
-                   stage_seconds=cold["stage_seconds"], stage_compile=cold.get("stage_compile"), jobs=cold["jobs"],
+                   cold_stage_seconds=cold["stage_seconds"], stage_compile=cold.get("stage_compile"), jobs=cold["jobs"],
                    quick=warm["quick"])
 
 
@@ -536,7 +536,7 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
             extra.append("stages (first run, empty cache): "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in r["cold_stage_seconds"].items()))
         if r.get("stage_compile"):
-            summary = compile_summary(r["stage_seconds"], r["stage_compile"])
+            summary = compile_summary(r.get("stage_seconds") or r.get("cold_stage_seconds") or {}, r["stage_compile"])
             if summary:
                 extra.append("where programs took the time: " + summary)
         if r.get("carried_over"):

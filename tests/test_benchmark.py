@@ -143,3 +143,63 @@ def test_no_scaling_carries_the_study_of_the_file_it_updates():
     old = {"quick": False, "prediction_scaling": [{"factor": "N", "value": 2}, {"factor": "H", "value": 1}]}
     assert carried_scaling(old, quick=False) == [dict(r, carried_over=True) for r in old["prediction_scaling"]]
     assert carried_scaling(old, quick=True) == [] and carried_scaling(None, quick=False) == []
+
+
+# --- the dense-crowd study ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("density", [1.0, 3.0])
+def test_dense_crowds_move_like_two_opposing_flows_at_their_density(eth_scene, density):
+    from crowdgp.analysis.benchmark_crowds import dense_crowd
+    from crowdgp.geometry import pixel_to_world
+
+    crowd = dense_crowd(eth_scene, 200, density)
+    assert crowd.history_px.shape == (200, 8, 2) and crowd.observed.all()
+    world = pixel_to_world(crowd.history_px, eth_scene.homography)
+    vel = np.diff(world, axis=1).mean(axis=1) / eth_scene.seconds_per_step  # m/s
+    speed = np.linalg.norm(vel, axis=1)
+    assert 1.2 < np.median(speed) < 1.4
+    east = vel[:, 0] > 0
+    assert 0.35 < east.mean() < 0.65 and np.all(np.abs(vel[:, 1]) < 0.5 * speed)  # two flows along x
+    now = world[:, -1]
+    # people per m^2 inside the crowd's convex extent: the lattice's, within 20 %
+    span = np.ptp(now, axis=0)
+    assert abs(200 / np.prod(span + 1 / np.sqrt(density)) - density) < 0.2 * density
+    with pytest.raises(ValueError, match="density"):
+        dense_crowd(eth_scene, 10, 0.0)
+
+
+def test_loglog_slope_and_the_targets_judged_on_the_slower_density():
+    from crowdgp.analysis import benchmark_crowds as bc
+
+    n = np.array([11, 25, 50, 100, 200, 400])
+    assert bc.loglog_slope(n, 3e-5 * n**1.5) == pytest.approx(1.5)
+    assert bc.loglog_slope(n, 1e-4 * n) == pytest.approx(1.0)
+    assert bc.loglog_slope([11, 25, 50], [1, 2, 3]) is None  # one size from N = 50 on
+    rows = [{"density_per_m2": d, "N": k, "median_s": t, "min_s": t, "max_s": t, "all_pairs_median_s": 2 * t,
+             "same_samples_as_all_pairs": True, "peak_resident_mib": 100.0}
+            for d, scale in ((1.0, 1e-4), (3.0, 2e-4)) for k in n for t in [scale * k]]
+    results = bc.target_results(rows, benchmark._result)
+    assert [r["name"] for r in results] == ["predict_n100", "predict_n400"]
+    r100 = results[0]
+    assert r100["density_per_m2"] == 3.0 and r100["crowdgp_median_s"] == pytest.approx(0.02)
+    assert r100["met"] is False and r100["ratio"] == pytest.approx(2.0)
+    assert bc.target_results([r for r in rows if r["N"] != 400], benchmark._result)[-1]["name"] == "predict_n100"
+    assert set(bc.slopes(rows)) == {"1.0", "3.0"}
+
+
+def test_peak_resident_sees_an_allocation():
+    from crowdgp.analysis.benchmark_crowds import peak_resident
+
+    with peak_resident() as before:
+        pass
+    with peak_resident(interval_s=0.001) as during:
+        block = np.ones(64 * 2**20 // 8)  # 64 MiB, touched
+        block[::512] += 1.0
+        import time
+
+        time.sleep(0.05)
+        del block
+    if before["peak_mib"] is None:
+        pytest.skip("no /proc/self/statm here")
+    assert during["peak_mib"] >= before["peak_mib"] + 32

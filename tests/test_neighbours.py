@@ -176,6 +176,8 @@ def test_crowdgp_rollout_over_a_growing_table_is_the_all_pairs_rollout():
     _, got = pred.rollout(crowd, 6, key)
     assert int(got.neighbours_found) > 0
     np.testing.assert_array_equal(bits(got.samples), bits(want.samples))
+    _, again = pred.rollout(crowd, 6, key)  # starts with the table the first rollout needed
+    np.testing.assert_array_equal(bits(again.samples), bits(want.samples))
     grown = run_complete(lambda c: simulate_motion(params, fit.predictor, feats, mfeats, key, neighbours=c, **kw),
                          8, feats.current.shape[0])
     np.testing.assert_array_equal(bits(grown.samples), bits(want.samples))
