@@ -496,8 +496,9 @@ def test_gram_kernel_equals_exact_differences():
     assert np.array_equal(fast, fast.T) and np.all(np.diag(fast) == 1.7**2) and fast[7, 3] == 1.7**2
 
 
+# a few sizes: every new shape compiles the eager operations again (24 s with n drawn from 1..24)
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 24), st.sampled_from([1, 4, 16]))
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1, 2, 7, 24]), st.sampled_from([1, 4, 16]))
 def test_kernel_from_squared_differences_equals_exact_and_sklearn(seed, n, dim):
     """The shared-differences form (one contraction with 1 / l^2 per GP) = the exact differences of
     se_ard_matrix and scikit-learn's kernel, on count grids and on fractional (mean) grids, for

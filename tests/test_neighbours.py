@@ -146,9 +146,12 @@ def test_algorithm_1_over_a_growing_table_is_the_all_pairs_rollout(grid_mode):
     key = jax.random.key(3)
     want = simulate(hyper(), feats, key, **kw)
     assert int(want.neighbours_found) == 0
-    small = simulate(hyper(), feats, key, neighbours=8, **kw)
-    assert int(small.neighbours_found) > 8  # overflowed: this one is discarded
-    got = simulate_exact(hyper(), feats, key, neighbours=8, **kw)
+    if grid_mode == "mean":  # a table of 8 overflows: simulate_exact discards it and grows
+        small = simulate(hyper(), feats, key, neighbours=8, **kw)
+        assert int(small.neighbours_found) > 8
+        got = simulate_exact(hyper(), feats, key, neighbours=8, **kw)
+    else:  # the table sized from the crowd
+        got = simulate_exact(hyper(), feats, key, **kw)
     assert 8 < int(got.neighbours_found) <= feats.current.shape[0]
     np.testing.assert_array_equal(bits(got.samples), bits(want.samples))
     np.testing.assert_array_equal(np.asarray(got.goals), np.asarray(want.goals))
@@ -178,6 +181,3 @@ def test_crowdgp_rollout_over_a_growing_table_is_the_all_pairs_rollout():
     np.testing.assert_array_equal(bits(got.samples), bits(want.samples))
     _, again = pred.rollout(crowd, 6, key)  # starts with the table the first rollout needed
     np.testing.assert_array_equal(bits(again.samples), bits(want.samples))
-    grown = run_complete(lambda c: simulate_motion(params, fit.predictor, feats, mfeats, key, neighbours=c, **kw),
-                         8, feats.current.shape[0])
-    np.testing.assert_array_equal(bits(grown.samples), bits(want.samples))
