@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdgp.atomic import atomic_path, write_text
+from crowdgp.atomic import write_text
 from crowdgp.config import Config
 
 #: the study's grid
@@ -216,11 +216,9 @@ def target_results(rows: list[dict], result) -> list[dict]:
 
 
 def plot_crowd_scaling(rows: list[dict], path: Path) -> Path:
-    import matplotlib
+    from crowdgp.analysis.figures import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(9, 3.4))
     for d in sorted({r["density_per_m2"] for r in rows}):
         sel = sorted((r for r in rows if r["density_per_m2"] == d), key=lambda r: r["N"])
@@ -239,10 +237,7 @@ def plot_crowd_scaling(rows: list[dict], path: Path) -> Path:
     ax_t.set_yscale("log")
     fig.suptitle("Algorithm 1 on dense synthetic crowds (S = 100, H = 20)")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def crowd_markdown(rows: list[dict], figure: str = "crowd_scaling.png") -> list[str]:
