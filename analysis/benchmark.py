@@ -563,10 +563,11 @@ def run_benchmarks(scene, config: Config, out_dir: str | Path, *, repeats: int =
                          f"{r['first_call_s']:.2f} |")
         lines += ["", "![prediction scaling](prediction_scaling.png)"]
     if crowd_rows:
-        from crowdgp.analysis.benchmark_crowds import crowd_markdown, write_crowd_outputs
+        from crowdgp.analysis.benchmark_crowds import crowd_markdown, plot_crowd_scaling
 
         if not any(r.get("carried_over") for r in crowd_rows):
-            write_crowd_outputs(out_dir, crowd_rows)
+            write_text(out_dir / "crowd_scaling.csv", _scaling_csv(crowd_rows))
+            plot_crowd_scaling(crowd_rows, out_dir / "crowd_scaling.png")
             lines += [""] + crowd_markdown(crowd_rows)
         else:
             lines += ["", "Dense crowds: not measured in this run (--only): carried over from the earlier run "

@@ -4,7 +4,7 @@ Part of ``crowdgp benchmark`` (the ``crowds`` target). Algorithm 1 with the ETH 
 marginalised, mean grids, S = 100, H = 20) on synthetic crowds that move like real ones
 (:func:`dense_crowd`): N = 11, 25, 50, 100, 200, 400 at 1 and 3 people per m^2. At each size,
 side by side in one run: the default rollout (a neighbour table rebuilt every step once the
-padded crowd has :data:`~crowdgp.inference.rollout.LOCAL_FROM` agents) and the same rollout
+padded crowd has :data:`~crowdgp.models.neighbours.LOCAL_FROM` agents) and the same rollout
 counting all pairs, with whether their samples are the same bytes; the peak resident memory of
 the process during the calls (sampled every 2 ms); the log-log slope of time against N fitted
 from N = 50 on. Two targets come from it: ``predict_n100`` (at most 15 ms) and ``predict_n400``
@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from crowdgp.atomic import write_text
 from crowdgp.config import Config
 
 #: the study's grid
@@ -262,13 +261,3 @@ def crowd_markdown(rows: list[dict], figure: str = "crowd_scaling.png") -> list[
         if v["slope"] is not None and v["all_pairs_slope"] is not None) + ".", "",
         f"![crowd scaling]({figure})"]
     return lines
-
-
-def crowd_csv(rows: list[dict]) -> str:
-    keys = list(rows[0])
-    return "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
-
-
-def write_crowd_outputs(out_dir: Path, rows: list[dict]) -> None:
-    write_text(out_dir / "crowd_scaling.csv", crowd_csv(rows))
-    plot_crowd_scaling(rows, out_dir / "crowd_scaling.png")

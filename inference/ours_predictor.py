@@ -22,10 +22,9 @@ from crowdgp.inference.crowd import Crowd
 from crowdgp.inference.features import crowd_features
 from crowdgp.inference.map_fit import InteractionFit
 from crowdgp.inference.predictors import Prediction, register
-from crowdgp.inference.rollout import initial_capacity, simulate_exact
+from crowdgp.inference.rollout import simulate_exact
 from crowdgp.inference.training import train
 from crowdgp.models.features import Split
-from crowdgp.models.neighbours import capacity_for
 from crowdgp.numerics import require_x64
 from crowdgp.scene import Scene
 
@@ -78,19 +77,12 @@ class OursPredictor:
         feats = crowd_features(crowd, c.grid_size, c.window_px, max_pairs=c.max_pairs)
         # the simulator reads the collapsed pairs only: the raw ones stay out of its signature
         slim = feats._replace(pair_grids=None, pair_velocities=None, pair_mask=None)
-        n = slim.current.shape[0]
-        start = self.neighbours
-        if start is None:
-            start = initial_capacity(slim, c.window_px, self.grid_mode)
-            start = max(start, self._slots.get(n, 0)) if start else 0
         out = simulate_exact(
             self.hyper, slim, key, self.train,
             horizon=horizon, num_samples=c.num_samples, grid_mode=self.grid_mode,
             grid_size=c.grid_size, window_px=c.window_px, jitter=c.jitter, min_pairs=c.min_pairs_for_goal,
-            neighbours=start,
+            neighbours=self.neighbours, memory=self._slots,
         )
-        if start:
-            self._slots[n] = max(self._slots.get(n, 0), capacity_for(int(out.neighbours_found), n))
         return feats, out
 
     def predict(self, crowd: Crowd, horizon: int, key) -> Prediction:

@@ -55,7 +55,7 @@ from crowdgp.models.gp import (
     within_group_log_density,
 )
 from crowdgp.models.grids import frame_grids, frame_grids_local, mean_frame_grids, mean_frame_grids_local
-from crowdgp.models.neighbours import run_complete, starting_capacity
+from crowdgp.models.neighbours import LOCAL_FROM, run_complete, starting_capacity
 from crowdgp.models.kernels import se_ard_from_squared_differences, se_ard_matrix, squared_differences
 
 GRID_MODES = ("mean", "per_sample", "frozen")
@@ -358,38 +358,34 @@ def simulate(
     return Rollout(jnp.swapaxes(path, 0, 1), goals, post_goal, used_prior[0], found)
 
 
-#: padded crowds of fewer agents count all pairs (packed words win up to 16 agents,
-#: :mod:`crowdgp.models.grids`); larger ones a neighbour table. Measured side by side (ETH fit,
-#: S = 100, H = 20, synthetic crowds at 1 and 3 per m^2): padded to 32, 26.5 / 21.4 ms with the table
-#: against 36.0 / 35.6 ms over all pairs; padded to 64, 107 / 63 ms against 131 / 122 ms. From 64
-#: on, so that ETH's crowds (at most 27 people in a frame) keep the programs they compiled before
-LOCAL_FROM = 64
 
 
 def initial_capacity(feats: CrowdFeatures, window_px: float, grid_mode: str = "mean") -> int:
     """Neighbour-table slots to start a rollout with (``0``: all pairs):
     :func:`~crowdgp.models.neighbours.starting_capacity` at ``t`` for the window's half side.
-    Crowds of fewer than :data:`LOCAL_FROM` padded agents, and the frozen mode, which computes
-    no grid, count all pairs."""
+    Crowds of fewer than :data:`~crowdgp.models.neighbours.LOCAL_FROM` padded agents, and the
+    frozen mode, which computes no grid, count all pairs."""
     if feats.current.shape[0] < LOCAL_FROM or grid_mode == "frozen":
         return 0
     return starting_capacity(feats.current, feats.agent_mask, window_px / 2.0)
 
 
 def simulate_exact(hyper: Hyper, feats: CrowdFeatures, key: Array, train: Collapsed | None = None,
-                   *, neighbours: int | None = None, **options) -> Rollout:
+                   *, neighbours: int | None = None, memory: dict[int, int] | None = None,
+                   **options) -> Rollout:
     """:func:`simulate` with a neighbour table that grows until it misses no one.
 
     ``neighbours``: the table's first capacity (default :func:`initial_capacity`; ``0``: all
     pairs). A rollout whose table overflowed (``neighbours_found > neighbours``) is discarded and
     run again with the same key and :func:`~crowdgp.models.neighbours.capacity_for` slots, so
-    the samples are those of the all-pairs rollout, bit for bit (tested). ``options``: the
-    keyword arguments of :func:`simulate`.
+    the samples are those of the all-pairs rollout, bit for bit (tested). ``memory``: the
+    slots earlier rollouts needed (:func:`~crowdgp.models.neighbours.run_complete`).
+    ``options``: the keyword arguments of :func:`simulate`.
     """
     if neighbours is None:
         neighbours = initial_capacity(feats, options.get("window_px", 80.0), options.get("grid_mode", "mean"))
     return run_complete(lambda c: simulate(hyper, feats, key, train, neighbours=c, **options),
-                        neighbours, feats.current.shape[0])
+                        neighbours, feats.current.shape[0], memory)
 
 
 def trajectory_model(feats: CrowdFeatures, train: Collapsed | None = None, *, num_goals: int, num_cells: int,

@@ -33,6 +33,12 @@ from jax.typing import ArrayLike
 
 #: relative widening of the box test against rounding (false candidates are harmless)
 WIDEN = 1e-6
+#: padded crowds of fewer agents count all pairs (packed words win up to 16 agents,
+#: :mod:`crowdgp.models.grids`); larger ones a neighbour table. Measured side by side (ETH fit,
+#: S = 100, H = 20, synthetic crowds at 1 and 3 per m^2): padded to 32, 26.5 / 21.4 ms with the table
+#: against 36.0 / 35.6 ms over all pairs; padded to 64, 107 / 63 ms against 131 / 122 ms. From 64
+#: on, so that ETH's crowds (at most 27 people in a frame) keep the programs they compiled before
+LOCAL_FROM = 64
 
 
 class NeighbourTable(NamedTuple):
@@ -120,15 +126,25 @@ def starting_capacity(positions, present, half_width: float) -> int:
     return capacity_for(max(1, GROWTH * most), positions.shape[0])
 
 
-def run_complete(run, capacity: int, num_agents: int):
+def run_complete(run, capacity: int, num_agents: int, memory: dict[int, int] | None = None):
     """``run(capacity)`` (a rollout whose output has ``neighbours_found``) until its neighbour
     table missed no one: a result with ``neighbours_found > capacity`` is discarded and ``run``
-    called again with :func:`capacity_for` slots. ``capacity = 0`` (all pairs) runs once."""
+    called again with :func:`capacity_for` slots. ``capacity = 0`` (all pairs) runs once.
+
+    ``memory`` (a predictor's ``{padded size: slots}``): a table starts with at least the slots
+    the last rollout of the same padded size needed, and this one's are kept for the next, so a
+    small estimate costs one discarded rollout once, not every call. The samples do not depend
+    on it."""
+    if capacity and memory is not None:
+        capacity = max(capacity, memory.get(num_agents, 0))
     while True:
         out = run(capacity)
         if capacity == 0:
             return out
         found = int(np.max(np.asarray(out.neighbours_found)))
         if found <= capacity:
-            return out
+            break
         capacity = capacity_for(found, num_agents)
+    if memory is not None:
+        memory[num_agents] = max(memory.get(num_agents, 0), capacity_for(found, num_agents))
+    return out

@@ -16,12 +16,12 @@ from crowdgp.inference.motion_gp.correction_fit import ResidualPairs, fit_residu
 from crowdgp.inference.motion_gp.prior_fit import MotionFit
 from crowdgp.inference.motion_gp.predictor import MotionGPPredictor
 from crowdgp.inference.motion_gp.rollout import motion_features, residual_features, simulate_motion
-from crowdgp.inference.rollout import LOCAL_FROM, initial_capacity, simulate, simulate_exact
+from crowdgp.inference.rollout import initial_capacity, simulate, simulate_exact
 from crowdgp.models import grids
 from crowdgp.models.motion_gp import prior as motion_prior
 from crowdgp.models.gp import Hyper
 from crowdgp.models.motion_gp.options import MotionGPOptions
-from crowdgp.models.neighbours import capacity_for, neighbour_table, run_complete, starting_capacity
+from crowdgp.models.neighbours import LOCAL_FROM, capacity_for, neighbour_table, run_complete, starting_capacity
 
 W = 80.0
 _table = jax.jit(neighbour_table, static_argnums=(2, 3))
@@ -108,6 +108,11 @@ def test_run_complete_grows_the_table_until_nothing_is_missed():
     calls.clear()
     run_complete(run, 0, 100)
     assert calls == [0]
+    memory = {}  # a predictor's: the next rollout of the size starts with what this one needed
+    calls.clear()
+    run_complete(run, 8, 100, memory)
+    run_complete(run, 8, 100, memory)
+    assert calls == [8, 64, 64] and memory == {100: 64}
 
 
 # --- whole rollouts --------------------------------------------------------------------------

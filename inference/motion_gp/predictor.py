@@ -28,7 +28,7 @@ from crowdgp.inference.motion_gp.rollout import (
 from crowdgp.models.features import Split
 from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams
-from crowdgp.models.neighbours import capacity_for, run_complete
+from crowdgp.models.neighbours import run_complete
 from crowdgp.scene import Scene
 
 #: stride of the motion prior's training windows (every 2nd step: overlapping windows carry
@@ -79,17 +79,13 @@ class MotionGPPredictor:
         if self.opts.motion:
             mfeats = motion_features(crowd, self.opts, feats.current.shape[0])
             gp = self.fit.predictor if (self.fit is not None and self.opts.gp_gain > 0) else None
-            n = feats.current.shape[0]
             start = initial_capacity(feats, self.config.window_px) if gp is not None else 0
-            start = max(start, self._slots.get(n, 0)) if start else 0
             if self.motion_draws is None:
                 run = lambda c: simulate_motion(self.motion.params, gp, feats, mfeats, key, neighbours=c, **kw)  # noqa: E731
             else:
                 run = lambda c: simulate_motion_draws(self.motion_draws, gp, feats, mfeats, key,  # noqa: E731
                                                       neighbours=c, **kw)
-            out = run_complete(run, start, n)
-            if start:  # the next rollout of this padded size starts with the table this one needed
-                self._slots[n] = max(self._slots.get(n, 0), capacity_for(int(out.neighbours_found), n))
+            out = run_complete(run, start, feats.current.shape[0], self._slots)
         else:
             out = simulate_residual(self.fit.predictor, feats, key, **kw)
         return feats, out

@@ -54,7 +54,7 @@ from crowdgp.models.motion_gp.correction import (
 )
 from crowdgp.models.motion_gp.options import MotionGPOptions
 from crowdgp.models.motion_gp.prior import MotionParams, filter_history
-from crowdgp.models.neighbours import neighbour_table, starting_capacity
+from crowdgp.models.neighbours import LOCAL_FROM, neighbour_table, starting_capacity
 
 
 class ResidualFeatures(NamedTuple):
@@ -228,14 +228,10 @@ def simulate_residual(pred: DTCPredictor, feats: ResidualFeatures, key: Array, *
 
 # --- the motion-prior rollout (MotionGPOptions.motion) -------------------------------------------
 
-#: padded crowds of fewer agents count all pairs in the heading-frame grids; larger ones a
-#: neighbour table (the threshold of :data:`crowdgp.inference.rollout.LOCAL_FROM`)
-LOCAL_FROM = 64
-
-
 def initial_capacity(feats: ResidualFeatures, window_px: float) -> int:
-    """Neighbour-table slots to start :func:`simulate_motion` with (``0``: all pairs), for the
-    rotated window's reach ``W / sqrt(2)``."""
+    """Neighbour-table slots to start :func:`simulate_motion` with (``0``: all pairs below
+    :data:`~crowdgp.models.neighbours.LOCAL_FROM` padded agents), for the rotated window's reach
+    ``W / sqrt(2)``."""
     if feats.current.shape[0] < LOCAL_FROM:
         return 0
     return starting_capacity(feats.current, feats.agent_mask, window_px / np.sqrt(2.0))
