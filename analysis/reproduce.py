@@ -21,7 +21,7 @@ from crowdgp.atomic import atomic_path, write_text
 from crowdgp.compile_time import measured
 from crowdgp.config import Config
 from crowdgp.executors import describe
-from crowdgp.inference.predictors import DEFAULT_METHODS, RESOURCE_FILES, method, reading, with_full_bayes
+from crowdgp.inference.predictors import DEFAULT_METHODS, RESOURCE_FILES, method, reading, with_bayes_twins
 from crowdgp.provenance import stamp
 from crowdgp.scene import Scene, sha256_file
 
@@ -281,7 +281,7 @@ def reproduce(scene: Scene, config: Config, out_dir: str | Path, *, methods: Seq
         from crowdgp.errors import ConfigError
 
         raise ConfigError("a posterior file (--posterior, --motion-posterior) needs inference='nuts'")
-    methods = with_full_bayes(methods) if inference == "nuts" else list(methods)
+    methods = with_bayes_twins(methods) if inference == "nuts" else list(methods)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stages = Stages(quiet=not progress)

@@ -1,5 +1,6 @@
 """The paper's method behind the predictor interface: ``ours``, its ablation ``ours_frozen``, the
-form before the fold choice ``ours_untuned``, and full Bayes ``ours_nuts``.
+form before the fold choice ``ours_untuned``, and its three weak-prior twins: the MAP ``ours_map``,
+the Laplace approximation ``ours_laplace`` and full Bayes ``ours_nuts``.
 
 ``ours``: goal inference (eq. 5) and the joint Monte Carlo rollout with mean grids (Algorithm 1),
 fitted with the options :func:`ours_config` sets for what the paper leaves open (lengthscale
@@ -9,6 +10,12 @@ bounds, the true goal of a training pedestrian who stops), chosen on the trainin
 shared ``lengthscale_bounds`` and ``goal_stop_rule`` (the form before the choice, on the same
 data and goal rule as ``ours_nuts``, whose full-Bayes counterpart it is). The point prediction is
 the sample mean over the ``S`` Monte Carlo samples.
+
+MAP vs full Bayes, unconfounded: ``ours_untuned`` is type-II ML (flat priors, the paper);
+``ours_map`` is the mode under the weak priors of :mod:`crowdgp.models.interaction` (the prior's
+own effect); ``ours_laplace`` the Gaussian around the unconstrained mode reached from it
+(:mod:`crowdgp.inference.laplace_fit`) and ``ours_nuts`` the posterior itself (the effect of
+integrating over it). All four are fitted on the same pedestrians, goals and options.
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ from crowdgp.scene import Scene
 PAPER_METHOD, FROZEN_METHOD = "ours", "ours_frozen"
 #: the paper's model with the shared options (before the fold choice)
 UNTUNED_METHOD = "ours_untuned"
+#: its weak-prior twins: MAP, Laplace, NUTS
+MAP_METHOD, LAPLACE_METHOD, NUTS_METHOD = "ours_map", "ours_laplace", "ours_nuts"
 
 
 def ours_config(config: Config) -> Config:
@@ -124,7 +133,29 @@ def build_ours_untuned(scene: Scene, split: Split, config: Config) -> OursPredic
     return OursPredictor(train(scene, config).fit, config, grid_mode="mean", name=UNTUNED_METHOD)
 
 
-@register("ours_nuts", reads="posterior", sampled=True, cost=5, full_bayes_of=UNTUNED_METHOD)
+@register(MAP_METHOD, sampled=True, cost=3, bayes_twin_of=UNTUNED_METHOD)
+def build_ours_map(scene: Scene, split: Split, config: Config) -> OursPredictor:
+    """``ours_untuned``'s model at the mode of the weak-prior posterior (``config.prior="weak"``)."""
+    return OursPredictor(train(scene, config.replace(prior="weak")).fit, config, grid_mode="mean",
+                         name=MAP_METHOD)
+
+
+@register(LAPLACE_METHOD, sampled=True, cost=4, bayes_twin_of=UNTUNED_METHOD)
+def build_ours_laplace(scene: Scene, split: Split, config: Config, *, num_draws: int | None = None) -> OursPredictor:
+    """``ours_untuned``'s model with hyperparameters drawn from the Laplace approximation at the
+    weak-prior mode (:func:`crowdgp.inference.laplace_fit.run_laplace_fit`): Monte Carlo sample
+    ``s`` uses draw ``s`` (``K = S``, or ``num_draws`` / ``config.nuts_predict_draws``), as
+    ``ours_nuts`` does with its posterior draws."""
+    from crowdgp.inference.laplace_fit import run_laplace_fit
+    from crowdgp.inference.nuts_fit import hyper_draws
+
+    k = num_draws or config.nuts_predict_draws or config.num_samples
+    lf = run_laplace_fit(scene, config, num_draws=k, groups=False)
+    return OursPredictor(lf.fit, config, grid_mode="mean", name=LAPLACE_METHOD,
+                         hyper_draws=hyper_draws(lf.posterior))
+
+
+@register(NUTS_METHOD, reads="posterior", sampled=True, cost=5, bayes_twin_of=UNTUNED_METHOD)
 def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior=None,
                     fit: InteractionFit | None = None, num_draws: int | None = None):
     """Full-Bayes ``ours``: Monte Carlo sample ``s`` uses posterior draw ``s`` (``K = S`` draws).
@@ -157,4 +188,4 @@ def build_ours_nuts(scene: Scene, split: Split, config: Config, *, posterior=Non
         tree, point = posterior, median_fit(posterior, jitter=config.jitter)
     total = tree["posterior"].sizes["chain"] * tree["posterior"].sizes["draw"]
     draws = hyper_draws(tree, min(num_draws or config.nuts_predict_draws or config.num_samples, total))
-    return OursPredictor(point, config, grid_mode="mean", name="ours_nuts", hyper_draws=draws)
+    return OursPredictor(point, config, grid_mode="mean", name=NUTS_METHOD, hyper_draws=draws)

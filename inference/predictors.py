@@ -88,8 +88,9 @@ class Method:
         reads: the resource (:data:`RESOURCES`) the factory takes as a keyword, or ``None``.
         sampled: its Monte Carlo samples are kept and scored (``samples.nc``).
         cost: relative evaluation cost; a worker pool starts the costliest first.
-        full_bayes_of: the method whose full-Bayes twin this is: ``reproduce --inference nuts``
-            adds it beside that one.
+        bayes_twin_of: the method whose Bayesian twin this is (the same model under the weak
+            prior: its MAP, a Laplace approximation or NUTS, which separate the prior's effect from
+            that of integrating over it): ``reproduce --inference nuts`` adds it beside that one.
         published: the paper's Table I values of this method (``paper`` protocol, pixels),
             ``{"ade": (...), "fde": (...)}`` at :data:`PAPER_HORIZONS`, or ``None``.
         paper_model: the paper's own model (whose claims against the other published methods
@@ -102,7 +103,7 @@ class Method:
     reads: str | None = None
     sampled: bool = False
     cost: float = 0.0
-    full_bayes_of: str | None = None
+    bayes_twin_of: str | None = None
     published: dict[str, tuple[float, ...]] | None = None
     paper_model: bool = False
     baseline: bool = False
@@ -157,12 +158,13 @@ def method(name: str) -> Method:
     return registry[name]
 
 
-def with_full_bayes(names: Sequence[str]) -> list[str]:
-    """``names`` followed by the full-Bayes twin of each that has one and is not listed yet."""
+def with_bayes_twins(names: Sequence[str]) -> list[str]:
+    """``names`` followed by the Bayesian twins of each (:attr:`Method.bayes_twin_of`, in the order
+    they are registered) that are not listed yet."""
     registry = load_methods()
     out = list(names)
     for name in names:
-        out += [m.name for m in registry.values() if m.full_bayes_of == name and m.name not in out]
+        out += [m.name for m in registry.values() if m.bayes_twin_of == name and m.name not in out]
     return out
 
 

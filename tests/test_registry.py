@@ -22,10 +22,10 @@ from crowdgp.inference.predictors import (
     method,
     reading,
     register,
-    with_full_bayes,
+    with_bayes_twins,
 )
 
-TABLE_METHODS = {"ours", "ours_frozen", "ours_untuned", "ours_nuts", "igp", "constant_velocity", "social_force",
+TABLE_METHODS = {"ours", "ours_frozen", "ours_untuned", "ours_map", "ours_laplace", "ours_nuts", "igp", "constant_velocity", "social_force",
                  "crowdgp", "crowdgp_nuts", "crowdgp_cal", "crowdgp_nuts_cal"}
 
 
@@ -40,22 +40,23 @@ def test_entries_are_consistent():
     assert [m.name for m in registry.values() if m.paper_model] == ["ours"]
     for entry in registry.values():
         assert entry.reads in (None, *RESOURCES)
-        assert entry.full_bayes_of is None or entry.full_bayes_of in registry
+        assert entry.bayes_twin_of is None or entry.bayes_twin_of in registry
         for values in (entry.published or {}).values():
             assert len(values) == len(PAPER_HORIZONS)
-    # the full-Bayes twins read a posterior, and are sampled like their MAP method
+    # the Bayesian twins read a posterior or fit in their own stage (never the run's MAP fit),
+    # and are sampled like the method they are the twin of
     for entry in registry.values():
-        if entry.full_bayes_of is not None:
-            assert entry.reads in ("posterior", "motion_posterior")
-            assert entry.sampled == registry[entry.full_bayes_of].sampled
+        if entry.bayes_twin_of is not None:
+            assert entry.reads in (None, "posterior", "motion_posterior")
+            assert entry.sampled == registry[entry.bayes_twin_of].sampled
 
 
-def test_full_bayes_twins_follow_their_methods_in_order():
-    assert with_full_bayes(DEFAULT_METHODS) == [*DEFAULT_METHODS, "ours_nuts", "crowdgp_nuts",
-                                                 "crowdgp_nuts_cal"]
-    assert with_full_bayes(["constant_velocity"]) == ["constant_velocity"]
-    assert with_full_bayes(["ours", "ours_nuts"]) == ["ours", "ours_nuts"]
-    assert reading("posterior", with_full_bayes(DEFAULT_METHODS)) == ["ours_nuts"]
+def test_bayes_twins_follow_their_methods_in_order():
+    assert with_bayes_twins(DEFAULT_METHODS) == [*DEFAULT_METHODS, "ours_map", "ours_laplace", "ours_nuts",
+                                                 "crowdgp_nuts", "crowdgp_nuts_cal"]
+    assert with_bayes_twins(["constant_velocity"]) == ["constant_velocity"]
+    assert with_bayes_twins(["ours", "ours_nuts"]) == ["ours", "ours_nuts"]
+    assert reading("posterior", with_bayes_twins(DEFAULT_METHODS)) == ["ours_nuts"]
     assert reading("fit", DEFAULT_METHODS) == ["ours", "ours_frozen"]
 
 
@@ -82,7 +83,7 @@ def test_a_new_method_is_one_registration():
             return Prediction(np.zeros((horizon, 1, 2)))
 
     try:
-        register("standing_still", cost=0.5, full_bayes_of=None)(lambda scene, split, config: Still())
+        register("standing_still", cost=0.5, bayes_twin_of=None)(lambda scene, split, config: Still())
         assert method("standing_still").cost == 0.5
         assert build("standing_still", None, None, None, fit=object()).name == "standing_still"
         with pytest.raises(ValueError, match="registered twice"):

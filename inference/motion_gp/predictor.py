@@ -164,7 +164,7 @@ def fit_motion_nuts_on(scene: Scene, ped_ids, opts: MotionGPOptions, config: Con
     return motion, post
 
 
-@register(NUTS_METHOD, reads="motion_posterior", sampled=True, cost=8, full_bayes_of=MAP_METHOD)
+@register(NUTS_METHOD, reads="motion_posterior", sampled=True, cost=8, bayes_twin_of=MAP_METHOD)
 def build_nuts(scene: Scene, split: Split, config: Config, *, opts: MotionGPOptions | None = None,
                fit: ResidualFit | None = None, motion: MotionFit | None = None,
                motion_posterior=None) -> MotionGPPredictor:

@@ -194,7 +194,7 @@ def build_cal(scene: Scene, split: Split, config: Config, *, options: Recalibrat
 
 
 @register("crowdgp_nuts_cal", reads="motion_posterior", sampled=True, cost=9,
-          full_bayes_of="crowdgp_cal")
+          bayes_twin_of="crowdgp_cal")
 def build_nuts_cal(scene: Scene, split: Split, config: Config, *,
                    options: RecalibrationOptions | None = None, **kw) -> RecalibratedPredictor:
     """``crowdgp_nuts`` (the motion prior's posterior predictive) with online recalibration."""
