@@ -14,13 +14,17 @@ Inference (``fit``):
 
 - ``"ml"``: type-II maximum likelihood under flat priors (the paper; ``Config.prior = "flat"``);
 - ``"map"``: the mode under the weak priors of :mod:`crowdgp.models.interaction`;
+- ``"laplace"``: a Gaussian around the weak-prior mode in NumPyro's unconstrained space
+  (:mod:`crowdgp.inference.laplace_fit`); its tree has a NUTS tree's layout, one chain of draws,
+  and ``sample_stats`` ``lp`` / ``log_q`` for ``arviz_stats.loo_approximate_posterior``;
 - ``"nuts"``: the posterior under the same weak priors (NumPyro NUTS, one sampler per GP); its
   :attr:`Fit.tree` is the complete ArviZ ``DataTree`` (:mod:`crowdgp.inference.nuts_fit`), so
   ``arviz_stats.loo(fit.tree)``, :func:`compare` and every ArviZ plot work on it.
 
 A point fit's :attr:`Fit.tree` holds its hyperparameters as a one-draw ``posterior`` and its
 per-pedestrian leave-one-out terms at that point (``log_likelihood``, plug-in: the point was fitted
-on these data, so the sum is optimistic; :func:`elpd_plugin`). PSIS-LOO needs posterior draws.
+on these data, so the sum is optimistic; :func:`elpd_plugin`). :func:`compare` ranks any of these
+fits by ELPD (PSIS-LOO or leave-future-out) with paired standard errors.
 """
 
 from __future__ import annotations
@@ -32,8 +36,9 @@ import numpy as np
 import xarray as xr
 
 from crowdgp.config import Config
+from crowdgp.inference.posterior_groups import point_tree
 
-INFERENCE = ("ml", "map", "nuts")
+INFERENCE = ("ml", "map", "laplace", "nuts")
 
 
 class Fit(NamedTuple):
@@ -96,47 +101,19 @@ def fit(scene, *, inference: str = "ml", config: Config | None = None, seed: int
         nf = run_nuts_fit(scene, config, num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples,
                           seed=seed, progress=progress, workers=workers, scheduler=scheduler)
         return Fit(nf.fit, nf.posterior, config, inference, scene.data_hash, nf.goal_data, time.perf_counter() - t0)
+    if inference == "laplace":
+        from crowdgp.inference.laplace_fit import run_laplace_fit
+
+        config = config.replace(prior="weak")
+        lf = run_laplace_fit(scene, config, num_draws=None if num_samples is None else num_samples * (num_chains or 1),
+                             seed=seed)
+        return Fit(lf.fit, lf.posterior, config, inference, scene.data_hash, lf.goal_data, time.perf_counter() - t0)
     from crowdgp.inference.training import train
 
     config = config.replace(prior="flat" if inference == "ml" else "weak")
     trained = train(scene, config)
     tree = point_tree(trained.fit, trained.goal_data, config)
     return Fit(trained.fit, tree, config, inference, scene.data_hash, trained.goal_data, time.perf_counter() - t0)
-
-
-def point_tree(model, goal_data, config: Config) -> xr.DataTree:
-    """A point fit as a DataTree: ``posterior`` (one chain, one draw; dims goal, axis[, cell]),
-    ``log_likelihood`` (the plug-in leave-one-pedestrian-out terms at the point) and
-    ``observed_data`` (the training velocities, ``(pair, axis)``)."""
-    import jax
-
-    from crowdgp.inference.map_fit import AXES, goal_pairs
-    from crowdgp.inference.posterior_groups import GPData, pointwise_log_likelihood
-
-    h = model.hyper
-    sites = {"sigma_f": h.sigma_f, "sigma_n": h.sigma_n, "mean": h.mean, "lengthscale": h.lengthscale}
-    post = xr.Dataset({k: (("chain", "draw", "goal", "axis") + (("cell",) if k == "lengthscale" else ()),
-                           np.asarray(v)[None, None]) for k, v in sites.items()},
-                      coords={"goal": np.arange(h.sigma_f.shape[0]), "axis": list(AXES)})
-    data, layout, velocity = goal_pairs(goal_data)
-    terms, peds = [], []
-    for g, pairs in enumerate(goal_data.pairs):
-        ids = np.unique(pairs.ped_ids)
-        per_axis = 0.0
-        for a in range(2):
-            cut = lambda x, g=g, a=a: x[g : g + 1, a : a + 1]  # noqa: E731
-            gp = GPData(jax.tree.map(cut, data), jax.tree.map(cut, layout), cut(velocity), ids)
-            draw = {k: np.asarray(v)[g : g + 1, a : a + 1][None] for k, v in sites.items()}
-            per_axis = per_axis + pointwise_log_likelihood(draw, gp, mean_function="constant",
-                                                           jitter=config.jitter)[0][0]
-        terms.append(per_axis)
-        peds.append(ids)
-    log_lik = xr.Dataset({"velocity": (("chain", "draw", "pedestrian"), np.concatenate(terms)[None, None])},
-                         coords={"pedestrian": np.concatenate(peds)},
-                         attrs={"plug_in": "leave-one-pedestrian-out at the fitted point, not a posterior"})
-    velocity_all = np.concatenate([np.asarray(p.velocities) for p in goal_data.pairs])
-    observed = xr.Dataset({"velocity": (("pair", "axis"), velocity_all)}, coords={"axis": list(AXES)})
-    return xr.DataTree.from_dict({"posterior": post, "log_likelihood": log_lik, "observed_data": observed})
 
 
 def elpd_plugin(fit_: Fit) -> tuple[float, float]:
@@ -148,16 +125,35 @@ def elpd_plugin(fit_: Fit) -> tuple[float, float]:
     return float(terms.sum()), float(np.sqrt(len(terms)) * terms.std(ddof=1))
 
 
-def compare(fits: dict[str, Fit]):
-    """PSIS-LOO comparison of posterior fits (``arviz_stats.compare`` on their trees): ELPD, its
-    standard error, the differences with their standard errors, ``p_loo`` and Pareto k warnings."""
-    import arviz_stats
+def compare(fits: dict[str, Fit], *, criterion: str = "loo", min_pedestrians: int = 10) -> list[dict]:
+    """Fits of one scene and training split compared by ELPD, best first
+    (:func:`crowdgp.analysis.compare.compare_rows`): ``criterion="loo"`` leave one pedestrian out
+    (PSIS-LOO for NUTS, PSIS-LOO corrected by ``p / q`` for Laplace, plug-in terms for point
+    fits), ``"lfo"`` leave future out; each row has ``elpd``, ``se``, ``elpd_diff``, ``dse``,
+    ``p``, ``max_pareto_k`` and ``k_above``."""
+    from crowdgp.analysis import compare as cmp
+    from crowdgp.inference.posterior_groups import goal_gps
 
-    point = [name for name, f in fits.items() if f.inference != "nuts"]
-    if point:
-        raise ValueError(f"{point}: point fits have no posterior draws for PSIS-LOO (fit with inference='nuts'; "
-                         "elpd_plugin gives a point fit's own leave-one-pedestrian-out sum)")
-    return arviz_stats.compare({name: f.tree for name, f in fits.items()})
+    if criterion not in ("loo", "lfo"):
+        raise ValueError(f"criterion must be 'loo' or 'lfo', got {criterion!r}")
+    if len({f.data_hash for f in fits.values()}) != 1:
+        raise ValueError("the fits are of different scenes (data hashes differ)")
+    first = next(iter(fits.values()))
+    gps = goal_gps(first.goal_data)
+    fitted = []
+    for name, f in fits.items():
+        if f.inference in ("ml", "map"):
+            draws, weights = cmp.point_draws(f.model), None
+        else:
+            draws = cmp.tree_draws(f.tree)
+            weights = cmp.laplace_log_ratios(f.tree) if f.inference == "laplace" else None
+        fitted.append(cmp.Fitted(name, f.inference, f.model, draws, weights, f.seconds))
+    if criterion == "loo":
+        terms = [cmp.loo_terms(f, gps, first.config) for f in fitted]
+    else:
+        terms = [cmp.lfo_terms(f, gps, first.goal_data, first.config, min_pedestrians=min_pedestrians)
+                 for f in fitted]
+    return cmp.compare_rows(terms)
 
 
 def predict(fit_: Fit, scene, frame: int, horizon: int = 12, *, seed: int = 0, num_samples: int | None = None,

@@ -376,6 +376,8 @@ _LATER: list[tuple[str, str, str]] = [
      "the paper's model under the choices the paper leaves open, on time folds of the training part"),
     ("check", "crowdgp.commands.cmd_check",
      "simulation-based calibration of the NUTS sampler of the paper's GPs"),
+    ("compare", "crowdgp.commands.cmd_compare",
+     "MAP vs full Bayes: PSIS-LOO, leave-future-out, LOO-PIT and paired held-out scores of four fits"),
 ]
 def _sensitivity_args(p):
     from crowdgp.analysis.sensitivity import VARIANTS
@@ -404,8 +406,23 @@ def _check_args(p):
     p.add_argument("--no-progress", action="store_true")
 
 
+def _compare_args(p):
+    _add_common(p)
+    p.add_argument("--run", metavar="DIR",
+                   help="a `reproduce --inference nuts` folder: its config, posterior.nc and samples.nc are read "
+                        "(fits it lacks are made here)")
+    p.add_argument("--out", metavar="DIR", default=str(REPORTS / "workflow" / "compare"),
+                   help="output folder (default reports/workflow/compare)")
+    p.add_argument("--laplace-draws", type=int, help="draws of the Laplace fit (default chains x draws of NUTS)")
+    p.add_argument("--lfo-draws", type=int, default=400, help="draws used by leave-future-out (default 400)")
+    p.add_argument("--min-pedestrians", type=int, default=10,
+                   help="leave-future-out scores pedestrians after the first N in time (default 10)")
+    p.add_argument("--no-progress", action="store_true")
+
+
 _LATER_ARGS: dict = {"predict": _predict_args, "reproduce": _reproduce_args, "benchmark": _benchmark_args,
-                     "ablation": _ablation_args, "sensitivity": _sensitivity_args, "check": _check_args}
+                     "ablation": _ablation_args, "sensitivity": _sensitivity_args, "check": _check_args,
+                     "compare": _compare_args}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -257,6 +257,32 @@ def cmd_check(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    """``crowdgp compare``: MAP vs full Bayes (:mod:`crowdgp.analysis.compare`)."""
+    import json
+
+    from crowdgp.analysis.compare import run_compare
+    from crowdgp.config import Config
+
+    if args.run:
+        run_json = Path(args.run) / "run.json"
+        if not run_json.exists():
+            raise CrowdGPError(f"{args.run}: no run.json (give the folder of a `crowdgp reproduce` run)")
+        try:
+            config = Config.from_dict(json.loads(run_json.read_text())["config"])
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise CrowdGPError(f"{run_json}: not a crowdgp run record ({exc})") from exc
+    else:
+        config = _load_config(args)
+    scene = _scene(args, config)
+    md = run_compare(scene, config, args.out, run_dir=args.run, quick=args.quick, laplace_draws=args.laplace_draws,
+                     lfo_draws=args.lfo_draws, min_pedestrians=args.min_pedestrians, progress=not args.no_progress)
+    print(md.read_text())
+    names = ("compare.csv", "heldout.csv", "loo_pit.png", "calibration.png", "run.json")
+    print("written: " + ", ".join(str(md.with_name(n)) for n in (md.name, *names)))
+    return 0
+
+
 def cmd_ablation(args) -> int:
     """``crowdgp ablation``: the fold ablation, the one test run (``--final``) or paired
     differences of a reproduce folder (``--paired-from``)."""

@@ -55,9 +55,11 @@ from crowdgp.config import Config
 from crowdgp.executors import describe, open_executor
 from crowdgp.workers import blas_one_thread
 from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs, log_marginal
-from crowdgp.inference.posterior_groups import GPData, assemble_groups, gp_groups, gp_name, gp_tree
+from crowdgp.inference.posterior_groups import (  # noqa: F401  (gp_data, trim_one: read from here too)
+    GPData, assemble_groups, gp_data, gp_groups, gp_name, gp_tree, trim_one,
+)
 from crowdgp.models.features import GoalData
-from crowdgp.models.gp import Collapsed, Hyper, PairLayout
+from crowdgp.models.gp import Collapsed, Hyper
 from crowdgp.models.interaction import interaction_model
 from crowdgp.scene import Scene
 
@@ -89,25 +91,6 @@ class NutsFit(NamedTuple):
     seconds: NDArray[np.float64]
     wall_seconds: float
     goal_data: GoalData
-
-
-def trim_one(data: Collapsed, g: int, a: int, trim: bool = True) -> Collapsed:
-    """GP ``(g, a)``'s collapsed data with batch ``(1, 1)``, cut to its real distinct grids.
-
-    :func:`crowdgp.models.gp.collapse` pads at the end, so the real entries are a prefix. With
-    ``trim=False`` the padding is kept (masked entries change nothing).
-    """
-    n = int(np.asarray(data.mask)[g, a].sum()) if trim else data.mask.shape[-1]
-    return jax.tree.map(lambda x: x[g : g + 1, a : a + 1, :n], data)
-
-
-def gp_data(data: Collapsed, layout: PairLayout, velocity, pedestrians, g: int, a: int,
-            trim: bool = True) -> GPData:
-    """GP ``(g, a)``'s data with batch ``(1, 1)``: :func:`trim_one` and its raw pairs (a prefix
-    too), cut to its own pairs with ``trim``."""
-    n = int(np.asarray(layout.mask)[g, a].sum()) if trim else layout.mask.shape[-1]
-    cut = lambda x: x[g : g + 1, a : a + 1, :n]  # noqa: E731
-    return GPData(trim_one(data, g, a, trim), jax.tree.map(cut, layout), cut(velocity), np.asarray(pedestrians))
 
 
 def make_mcmc(*, mean_function: str, jitter: float, num_chains: int, num_warmup: int, num_samples: int,
@@ -146,7 +129,9 @@ def _to_tree(mcmc, g: int, a: int, num_cells: int) -> tuple[xr.Dataset, xr.Datas
     return post, stats
 
 
-def _train_dataset(data: Collapsed) -> xr.Dataset:
+def train_dataset(data: Collapsed) -> xr.Dataset:
+    """The collapsed training data as the ``constant_data`` variables of a posterior tree
+    (dims goal, axis, distinct[, cell])."""
     gc = ("goal", "axis", "distinct")
     return xr.Dataset(
         {
@@ -366,7 +351,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     if config.mean_function == "zero":
         posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
     sample_stats = xr.concat(stats, dim="goal").assign_coords(axis=np.asarray(AXES))
-    const = _train_dataset(data)
+    const = train_dataset(data)
     const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
     const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
     groups = assemble_groups(done, goal_data, g_n)

@@ -34,8 +34,10 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from crowdgp.inference.map_fit import AXES
-from crowdgp.models.gp import Collapsed, Hyper, PairLayout, data_mean
-from crowdgp.models.gp_pointwise import collapsed_group_terms, group_rows
+from crowdgp.models.gp import Collapsed, Hyper, PairLayout, data_mean, masked_cov
+from crowdgp.models.gp_pointwise import (
+    collapsed_group_standardised, collapsed_group_terms, group_rows, group_sequential_log_density,
+)
 from crowdgp.models.interaction import interaction_model, prior_log_density
 
 #: the hyperparameter sites and their per-GP dims (after the sample dims)
@@ -55,6 +57,25 @@ class GPData(NamedTuple):
     layout: PairLayout
     velocity: jax.Array
     pedestrians: NDArray[np.int64]
+
+
+def trim_one(data: Collapsed, g: int, a: int, trim: bool = True) -> Collapsed:
+    """GP ``(g, a)``'s collapsed data with batch ``(1, 1)``, cut to its real distinct grids.
+
+    :func:`crowdgp.models.gp.collapse` pads at the end, so the real entries are a prefix. With
+    ``trim=False`` the padding is kept (masked entries change nothing).
+    """
+    n = int(np.asarray(data.mask)[g, a].sum()) if trim else data.mask.shape[-1]
+    return jax.tree.map(lambda x: x[g : g + 1, a : a + 1, :n], data)
+
+
+def gp_data(data: Collapsed, layout: PairLayout, velocity, pedestrians, g: int, a: int,
+            trim: bool = True) -> GPData:
+    """GP ``(g, a)``'s data with batch ``(1, 1)``: :func:`trim_one` and its raw pairs (a prefix
+    too), cut to its own pairs with ``trim``."""
+    n = int(np.asarray(layout.mask)[g, a].sum()) if trim else layout.mask.shape[-1]
+    cut = lambda x: x[g : g + 1, a : a + 1, :n]  # noqa: E731
+    return GPData(trim_one(data, g, a, trim), jax.tree.map(cut, layout), cut(velocity), np.asarray(pedestrians))
 
 
 def _hyper_of(draw: dict, gp: GPData, mean_function: str) -> Hyper:
@@ -90,6 +111,54 @@ def _pointwise(sites, data, layout, velocity, rows, mean_function, jitter):
                                      rows, jitter)
 
     return jax.lax.map(one, sites, batch_size=_BATCH)
+
+
+def standardised_residuals(draws: dict, gp: GPData, *, mean_function: str, jitter: float) -> NDArray:
+    """Each pair's residual standardised by its pedestrian's leave-one-out predictive at every
+    draw, ``(S, n)`` (:func:`crowdgp.models.gp_pointwise.collapsed_group_standardised`; ``Phi`` of
+    it is the LOO-PIT at that draw). ``draws`` as in :func:`pointwise_log_likelihood`."""
+    rows = jnp.asarray(group_rows(np.asarray(gp.layout.group[0, 0]), len(gp.pedestrians)))
+    sites = {k: jnp.asarray(v) for k, v in draws.items() if k in SITE_DIMS}
+    n = int(np.asarray(gp.layout.mask).sum())
+    return np.asarray(_standardised(sites, gp.data, gp.layout, gp.velocity, rows, mean_function, jitter))[:, :n]
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "jitter"))
+def _standardised(sites, data, layout, velocity, rows, mean_function, jitter):
+    gp = GPData(data, layout, velocity, None)
+    one_data = jax.tree.map(lambda a: a[0, 0], data)
+    one_layout = jax.tree.map(lambda a: a[0, 0], layout)
+    return jax.lax.map(lambda d: collapsed_group_standardised(_hyper_of(d, gp, mean_function), one_data, one_layout,
+                                                             velocity[0, 0], rows, jitter), sites, batch_size=_BATCH)
+
+
+def sequential_log_likelihood(draws: dict, gp: GPData, rank: NDArray, *, mean_function: str,
+                              jitter: float) -> NDArray:
+    """Chain-rule terms ``log p(y_i | y_<i, theta)`` at every draw, ``(S, P)`` (pedestrians in the
+    order of ``gp.pedestrians``; "earlier" is by ``rank``, ``(P,)`` the position of each pedestrian
+    in time, 0 first). Their sum over pedestrians is eq. 4's log marginal likelihood; they are the
+    pointwise terms of leave-future-out (Burkner, Gabry & Vehtari 2020). Dense ``n x n`` on the raw
+    pairs, ``draws`` as in :func:`pointwise_log_likelihood`."""
+    sites = {k: jnp.asarray(v) for k, v in draws.items() if k in SITE_DIMS}
+    rank = jnp.asarray(rank)
+    terms = _sequential(sites, gp.data, gp.layout, gp.velocity, rank, mean_function, jitter)
+    return np.asarray(terms)[:, np.asarray(rank)]
+
+
+@functools.partial(jax.jit, static_argnames=("mean_function", "jitter"))
+def _sequential(sites, data, layout, velocity, rank, mean_function, jitter):
+    gp = GPData(data, layout, velocity, None)
+    lay = jax.tree.map(lambda a: a[0, 0], layout)
+    x = data.inputs[0, 0][lay.index]
+    groups = jnp.where(lay.mask, rank[jnp.maximum(lay.group, 0)], -1)
+    y = jnp.where(lay.mask, velocity[0, 0], 0.0)
+
+    def one(draw):
+        h = _hyper_of(draw, gp, mean_function)
+        cov = masked_cov(h, x, jnp.full(y.shape, h.sigma_n**2), lay.mask, jitter)
+        return group_sequential_log_density(y, jnp.where(lay.mask, h.mean, 0.0), cov, groups, rank.shape[0])
+
+    return jax.lax.map(one, sites, batch_size=8)
 
 
 def log_prior(draws: dict, gp: GPData, *, mean_function: str) -> dict[str, NDArray]:
@@ -242,3 +311,50 @@ def assemble_groups(done: dict, goal_data, num_goals: int) -> dict[str, xr.Datas
     }, coords={"pair": np.arange(len(velocity))})
     return {"log_likelihood": log_lik, "log_prior": stack("log_prior"), "prior": stack("prior"),
             "observed_data": observed, "constant_data": const}
+
+
+def point_tree(model, goal_data, config) -> xr.DataTree:
+    """A point fit (:class:`~crowdgp.inference.map_fit.InteractionFit`) as a DataTree: ``posterior``
+    (one chain, one draw; dims goal, axis[, cell]), ``log_likelihood`` (the plug-in
+    leave-one-pedestrian-out terms at the point, summed over each pedestrian's x and y GPs) and
+    ``observed_data`` (the training velocities, ``(pair, axis)``)."""
+    h = model.hyper
+    sites = {"sigma_f": h.sigma_f, "sigma_n": h.sigma_n, "mean": h.mean, "lengthscale": h.lengthscale}
+    post = xr.Dataset({k: (("chain", "draw", "goal", "axis") + (("cell",) if k == "lengthscale" else ()),
+                           np.asarray(v)[None, None]) for k, v in sites.items()},
+                      coords={"goal": np.arange(h.sigma_f.shape[0]), "axis": list(AXES)})
+    terms, peds = [], []
+    for g, gps in enumerate(goal_gps(goal_data)):
+        per_axis = 0.0
+        for a, gp in enumerate(gps):
+            draw = {k: np.asarray(v)[g : g + 1, a : a + 1][None] for k, v in sites.items()}
+            per_axis = per_axis + pointwise_log_likelihood(draw, gp, mean_function="constant",
+                                                           jitter=config.jitter)[0][0]
+        terms.append(per_axis)
+        peds.append(gps[0].pedestrians)
+    log_lik = xr.Dataset({"velocity": (("chain", "draw", "pedestrian"), np.concatenate(terms)[None, None])},
+                         coords={"pedestrian": np.concatenate(peds)},
+                         attrs={"plug_in": "leave-one-pedestrian-out at the fitted point, not a posterior"})
+    velocity_all = np.concatenate([np.asarray(p.velocities) for p in goal_data.pairs])
+    observed = xr.Dataset({"velocity": (("pair", "axis"), velocity_all)}, coords={"axis": list(AXES)})
+    return xr.DataTree.from_dict({"posterior": post, "log_likelihood": log_lik, "observed_data": observed})
+
+
+def goal_gps(goal_data, trim: bool = True) -> list[tuple[GPData, GPData]]:
+    """Every GP's data with batch ``(1, 1)``, ``[(x, y) per goal]`` (trimmed to its own pairs and
+    distinct grids unless ``trim=False``)."""
+    from crowdgp.inference.map_fit import goal_pairs
+
+    data, layout, velocity = goal_pairs(goal_data)
+    peds = [np.unique(p.ped_ids) for p in goal_data.pairs]
+    return [tuple(gp_data(data, layout, velocity, peds[g], g, a, trim) for a in range(2))
+            for g in range(len(goal_data.pairs))]
+
+
+def first_frames(goal_data) -> dict[int, int]:
+    """Each training pedestrian's first frame among its pairs (the time order of leave-future-out)."""
+    out: dict[int, int] = {}
+    for p in goal_data.pairs:
+        for pid, frame in zip(np.asarray(p.ped_ids).tolist(), np.asarray(p.frames).tolist()):
+            out[pid] = min(frame, out.get(pid, frame))
+    return out

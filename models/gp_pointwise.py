@@ -127,6 +127,22 @@ def collapsed_group_terms(hyper: Hyper, data: Collapsed, layout: PairLayout, val
         ``(groups, pairs)``: ``log p(y_S | y_-S, theta)`` per group ``(num_groups,)`` (0 for an
         empty group) and ``log p(y_j | y_-j, theta)`` per pair ``(n,)`` (0 on padding), nats.
     """
+    w, g, s2 = _woodbury(hyper, data, layout, values, jitter)
+    q_diag = 1.0 / s2 - w[layout.index, layout.index] / s2**2
+    q_diag = jnp.where(layout.mask, q_diag, 1.0)
+    pairs = jnp.where(layout.mask, -0.5 * g**2 / q_diag + 0.5 * jnp.log(q_diag) - 0.5 * LOG_2PI, 0.0)
+
+    def one(r):
+        ok, c, gs = _block(r, w, g, s2, layout)
+        x = jax.scipy.linalg.cho_solve((c, True), gs)
+        return -0.5 * gs @ x + jnp.sum(jnp.log(jnp.diagonal(c))) - 0.5 * jnp.sum(ok) * LOG_2PI
+
+    return jax.vmap(one)(jnp.asarray(rows)), pairs
+
+
+def _woodbury(hyper: Hyper, data: Collapsed, layout: PairLayout, values: ArrayLike, jitter: float):
+    """``(W, g, s^2)`` of :func:`collapsed_group_terms`: ``Q = I / s^2 - Z W Z' / s^4`` and
+    ``g = Q (y - m)`` per pair (0 on padding)."""
     s2 = hyper.sigma_n**2 + jitter
     counts = jnp.where(data.mask, data.counts, 0.0)
     root = jnp.sqrt(counts)
@@ -139,20 +155,37 @@ def collapsed_group_terms(hyper: Hyper, data: Collapsed, layout: PairLayout, val
     resid = jnp.where(layout.mask, jnp.asarray(values) - hyper.mean, 0.0)
     t = jax.ops.segment_sum(resid, layout.index, num_segments=k.shape[0])
     g = jnp.where(layout.mask, resid / s2 - (w @ t)[layout.index] / s2**2, 0.0)
+    return w, g, s2
 
-    q_diag = 1.0 / s2 - w[layout.index, layout.index] / s2**2
-    q_diag = jnp.where(layout.mask, q_diag, 1.0)
-    pairs = jnp.where(layout.mask, -0.5 * g**2 / q_diag + 0.5 * jnp.log(q_diag) - 0.5 * LOG_2PI, 0.0)
+
+def _block(r, w, g, s2, layout: PairLayout):
+    """Group rows ``r (P,)`` (-1 padded): ``(ok, chol(Q_SS), g_S)``, the padded rows as identity."""
+    ok = r >= 0
+    idx = layout.index[jnp.where(ok, r, 0)]
+    both = ok[:, None] & ok[None, :]
+    eye = jnp.eye(r.shape[0], dtype=w.dtype)
+    block = jnp.where(both, eye / s2 - w[idx][:, idx] / s2**2, 0.0) + jnp.diag(jnp.where(ok, 0.0, 1.0))
+    return ok, jnp.linalg.cholesky(block), jnp.where(ok, g[jnp.where(ok, r, 0)], 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("jitter",))
+def collapsed_group_standardised(hyper: Hyper, data: Collapsed, layout: PairLayout, values: ArrayLike,
+                                 rows: ArrayLike, jitter: float) -> Array:
+    """Each pair's standardised residual under its pedestrian's leave-one-out predictive:
+    ``z_j = (y_j - E[y_j | y_-S]) / sd(y_j | y_-S)`` with ``S`` the pedestrian of pair ``j``
+    (``Q_SS^-1`` is the block's conditional covariance, ``Q_SS^-1 g_S`` its residual). Its
+    ``Phi(z_j)`` is the pair's LOO-PIT at ``theta``. Arguments as :func:`collapsed_group_terms`;
+    returns ``(n,)``, 0 on padding."""
+    w, g, s2 = _woodbury(hyper, data, layout, values, jitter)
 
     def one(r):
-        ok = r >= 0
-        idx = layout.index[jnp.where(ok, r, 0)]
-        both = ok[:, None] & ok[None, :]
-        eye = jnp.eye(r.shape[0], dtype=k.dtype)
-        block = jnp.where(both, eye / s2 - w[idx][:, idx] / s2**2, 0.0) + jnp.diag(jnp.where(ok, 0.0, 1.0))
-        c = jnp.linalg.cholesky(block)
-        gs = jnp.where(ok, g[jnp.where(ok, r, 0)], 0.0)
-        x = jax.scipy.linalg.cho_solve((c, True), gs)
-        return -0.5 * gs @ x + jnp.sum(jnp.log(jnp.diagonal(c))) - 0.5 * jnp.sum(ok) * LOG_2PI
+        ok, c, gs = _block(r, w, g, s2, layout)
+        resid = jax.scipy.linalg.cho_solve((c, True), gs)
+        cov_diag = jnp.diagonal(jax.scipy.linalg.cho_solve((c, True), jnp.eye(r.shape[0], dtype=w.dtype)))
+        return jnp.where(ok, resid / jnp.sqrt(cov_diag), 0.0)
 
-    return jax.vmap(one)(jnp.asarray(rows)), pairs
+    rows = jnp.asarray(rows)
+    z = jax.vmap(one)(rows)
+    n = layout.mask.shape[0]
+    flat = jnp.where(rows >= 0, rows, n)  # padded slots land past the end and are dropped
+    return jnp.zeros(n + 1, w.dtype).at[flat.ravel()].set(z.ravel())[:n]

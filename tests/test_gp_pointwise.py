@@ -145,3 +145,30 @@ def test_group_rows_lists_each_groups_rows():
 
     rows = group_rows(np.array([1, 0, 1, -1, 2, 1]), 4)
     np.testing.assert_array_equal(rows, [[1, -1, -1], [0, 2, 5], [4, -1, -1], [-1, -1, -1]])
+
+
+@pytest.mark.parametrize("seed,pad_pairs,pad_inputs", [(0, 0, 0), (1, 4, 3)])
+def test_standardised_residuals_are_those_of_the_reconditioned_predictive(seed, pad_pairs, pad_inputs):
+    """Each pair's z under its pedestrian's leave-one-out predictive equals scikit-learn's GP
+    conditioned on the other pedestrians (its noisy predictive mean and variance)."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    from crowdgp.models.gp_pointwise import collapsed_group_standardised, group_rows
+
+    hyper, x, y, groups, data, layout, values = _collapsed_problem(seed, pad_pairs, pad_inputs)
+    rows = group_rows(np.asarray(layout.group), 6)
+    z = np.asarray(collapsed_group_standardised(hyper, data, layout, values, rows, JITTER))
+    kernel = (ConstantKernel(float(hyper.sigma_f) ** 2) * RBF(np.asarray(hyper.lengthscale))
+              + WhiteKernel(float(hyper.sigma_n) ** 2 + JITTER))
+    expected = np.zeros(len(y))
+    for k in np.unique(groups):
+        held = groups == k
+        gp = GaussianProcessRegressor(kernel, optimizer=None, normalize_y=False)
+        gp.fit(x[~held], y[~held] - float(hyper.mean))
+        mu, cov = gp.predict(x[held], return_cov=True)
+        expected[held] = (y[held] - float(hyper.mean) - mu) / np.sqrt(np.diag(cov))
+    order = np.asarray(layout.group)[: len(y)]  # collapse_pairs keeps the pairs' order
+    assert np.array_equal(order, groups)
+    np.testing.assert_allclose(z[: len(y)], expected, rtol=1e-7, atol=1e-8)
+    assert np.all(z[len(y):] == 0.0)

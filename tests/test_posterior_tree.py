@@ -158,20 +158,20 @@ def test_posterior_predictive_checks_read_the_trees(tree):
         assert 0.0 <= r["p_value"] <= 1.0 and r["replicated_5"] <= r["replicated_median"] <= r["replicated_95"]
 
 
-def test_api_compare_takes_posterior_fits_and_refuses_point_fits(tree):
+def test_api_compare_ranks_posterior_and_point_fits(tree):
     from crowdgp import api
     from crowdgp.inference.map_fit import fit_map
 
     nuts = api.Fit(None, tree, Config(), "nuts", "ab" * 32, _goal_data(), 0.0)
-    worse = nuts._replace(tree=_shifted(tree, 3.0))
-    table = api.compare({"fitted": nuts, "shifted": worse})
-    assert list(table.index) == ["fitted", "shifted"]
     point = fit_map(_goal_data(), Config(map_restarts=0))
     ml = api.Fit(point, api.point_tree(point, _goal_data(), Config()), Config(), "ml", "ab" * 32, _goal_data(), 0.0)
     assert ml.tree["log_likelihood"]["velocity"].shape == (1, 1, 10)
     elpd, se = api.elpd_plugin(ml)
     assert np.isfinite(elpd) and se > 0
-    with pytest.raises(ValueError, match="point fits"):
-        api.compare({"ml": ml, "nuts": nuts})
+    rows = {r["fit"]: r for r in api.compare({"ml": ml, "nuts": nuts})}
+    import arviz_stats
+
+    assert rows["nuts"]["elpd"] == pytest.approx(float(arviz_stats.loo(tree).elpd), rel=1e-9)
+    assert rows["ml"]["elpd"] == pytest.approx(elpd, rel=1e-12) and np.isnan(rows["ml"]["p"])
     with pytest.raises(ValueError, match="PSIS-LOO"):
         api.elpd_plugin(nuts)
