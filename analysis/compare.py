@@ -56,6 +56,9 @@ from crowdgp.inference.ours_predictor import LAPLACE_METHOD, MAP_METHOD, NUTS_ME
 FITS = {UNTUNED_METHOD: "ml", MAP_METHOD: "map", LAPLACE_METHOD: "laplace", NUTS_METHOD: "nuts"}
 #: the held-out scores compared (``samples.nc`` metrics) and the horizons they are read at
 HELDOUT_METRICS = ("nll", "energy", "coverage_50", "coverage_90")
+#: the held-out contrasts beside "each fit minus ours_untuned": what integrating over the weak-prior
+#: posterior does at the weak prior (NUTS and Laplace minus its MAP)
+CONTRASTS = ((NUTS_METHOD, MAP_METHOD), (LAPLACE_METHOD, MAP_METHOD), (NUTS_METHOD, LAPLACE_METHOD))
 #: the columns of ``compare.csv``
 COLUMNS = ("fit", "inference", "criterion", "elpd", "se", "elpd_diff", "dse", "p", "max_pareto_k",
            "k_above", "good_k", "pedestrians", "draws")
@@ -373,9 +376,11 @@ def heldout_samples(scene, config: Config, fits: dict[str, Fitted], samples: xr.
 
 
 def paired_heldout(ds: xr.Dataset, config: Config, names: Sequence[str], reference: str = UNTUNED_METHOD,
-                   metrics: Sequence[str] = HELDOUT_METRICS) -> list[dict]:
+                   metrics: Sequence[str] = HELDOUT_METRICS, contrasts: Sequence[tuple[str, str]] = ()) -> list[dict]:
     """Per horizon and metric, each fit's mean and its difference to ``reference`` on the same
-    predictions, with the pedestrian-cluster bootstrap interval (:func:`crowdgp.analysis.metrics.paired_bootstrap_ci`)."""
+    predictions, with the pedestrian-cluster bootstrap interval (:func:`crowdgp.analysis.metrics.paired_bootstrap_ci`);
+    then one row per ``(fit, other)`` of ``contrasts``: ``fit - other`` (``reference`` column:
+    ``other``)."""
     from crowdgp.analysis.metrics import paired_bootstrap_ci
     from crowdgp.analysis.samples import METRIC_UNITS, score_samples
 
@@ -394,14 +399,15 @@ def paired_heldout(ds: xr.Dataset, config: Config, names: Sequence[str], referen
     for h in config.horizons:
         for metric in metrics:
             vals = {m: scores.per_horizon[h][metric][[index[m][c] for c in common]] for m in names}
-            for m in names:
+            pairs = [(m, reference) for m in names] + [(a, b) for a, b in contrasts if a in vals and b in vals]
+            for m, ref in pairs:
                 row = {"fit": m, "metric": metric, "horizon": h, "units": METRIC_UNITS[metric],
                        "mean": float(np.mean(vals[m])), "diff": 0.0, "low": 0.0, "high": 0.0,
-                       "reference": reference, "predictions": len(common)}
-                if m != reference:
-                    ci = paired_bootstrap_ci(vals[m], vals[reference], agent, [config.bootstrap_seed, h],
+                       "reference": ref, "predictions": len(common)}
+                if m != ref:
+                    ci = paired_bootstrap_ci(vals[m], vals[ref], agent, [config.bootstrap_seed, h],
                                              config.bootstrap_samples)
-                    row.update(diff=float(np.mean(vals[m] - vals[reference])), low=ci.low, high=ci.high)
+                    row.update(diff=float(np.mean(vals[m] - vals[ref])), low=ci.low, high=ci.high)
                 rows.append(row)
     return rows
 
@@ -536,7 +542,7 @@ def run_compare(scene, config: Config, out: str | Path, *, run_dir: str | Path |
     pits = {name: loo_pit(f, gps, config) for name, f in fits.items()}
     plot_loo_pit(pits, out / "loo_pit.png")
     ds, evaluated = heldout_samples(scene, config, fits, samples, progress=progress)
-    held = paired_heldout(ds, config, list(fits))
+    held = paired_heldout(ds, config, list(fits), contrasts=CONTRASTS)
     write_text(out / "heldout.csv", _csv(held))
     plot_calibration(ds, config, list(fits), out / "calibration.png")
     seconds = time.perf_counter() - t_start
@@ -590,14 +596,32 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
            + (f" Evaluated here: {', '.join(f'`{e}`' for e in evaluated)}." if evaluated else ""), "",
            "| metric | H | " + " | ".join(f"`{f}`" for f in fits) + " |",
            "|---|---|" + "---|" * len(fits)]
+    reference = held[0]["reference"]
+    horizons = sorted({r["horizon"] for r in held})
     for metric in HELDOUT_METRICS:
-        for h in sorted({r["horizon"] for r in held}):
+        for h in horizons:
             cells = []
             for f in fits:
-                r = next(x for x in held if x["fit"] == f and x["metric"] == metric and x["horizon"] == h)
+                r = next(x for x in held if x["fit"] == f and x["metric"] == metric and x["horizon"] == h
+                         and x["reference"] == reference)
                 cells.append(f"{r['mean']:.3f}" if f == r["reference"]
                              else f"{r['mean']:.3f} ({r['diff']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}])")
             md.append(f"| {metric} | {h} | " + " | ".join(cells) + " |")
+    contrasts = list(dict.fromkeys((r["fit"], r["reference"]) for r in held if r["reference"] != reference))
+    if contrasts:
+        md += ["", "### What integrating does at the weak prior", "",
+               "The same predictions, paired: each contrast with its 95% pedestrian-cluster bootstrap interval.", "",
+               "| metric | H | " + " | ".join(f"`{a}` - `{b}`" for a, b in contrasts) + " |",
+               "|---|---|" + "---|" * len(contrasts)]
+        for metric in HELDOUT_METRICS:
+            for h in horizons:
+                cells = []
+                for a, b in contrasts:
+                    r = next(x for x in held if x["fit"] == a and x["reference"] == b and x["metric"] == metric
+                             and x["horizon"] == h)
+                    cells.append(f"{r['diff']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}]")
+                md.append(f"| {metric} | {h} | " + " | ".join(cells) + " |")
+    md += ["", "## What it shows", ""] + _findings(rows, held, reference, max(horizons))
     md += ["", "## Calibration", "",
            "`loo_pit.png`: the LOO-PIT ECDF difference of the training pairs per GP; `calibration.png`: the "
            "ECDF difference of the truth's HDR level in the held-out forecasts. Both with 99% simultaneous "
@@ -610,3 +634,29 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
         md.append(f"| `{f}` | {kstest(u, 'uniform').pvalue:.3g} |")
     md += ["", f"Wall time {seconds:.0f} s" + (f"; reads `{Path(run_dir).name}`." if run_dir is not None else "."), ""]
     return "\n".join(md)
+
+
+def _findings(rows: list[dict], held: list[dict], reference: str, horizon: int) -> list[str]:
+    """Sentences computed from the rows: how reliable each criterion is, and the held-out effects
+    of the prior and of integrating over it at ``horizon``."""
+    out = []
+    for crit, label in (("loo", "PSIS-LOO"), ("lfo", "PSIS-LFO")):
+        for r in rows:
+            if r["criterion"] == crit and r["draws"] > 1 and r["k_above"]:
+                out.append(f"- {label} of `{r['fit']}` is unreliable: Pareto k above {r['good_k']:.2f} for "
+                           f"{r['k_above']} of its {'pedestrians' if crit == 'loo' else 'origins'} "
+                           f"(largest {r['max_pareto_k']:.2f}); its ELPD is not evidence either way.")
+    effects = ((MAP_METHOD, reference, "the weak prior"), (NUTS_METHOD, MAP_METHOD, "integrating (NUTS)"),
+               (LAPLACE_METHOD, MAP_METHOD, "integrating (Laplace)"))
+    for a, b, what in effects:
+        parts = []
+        for metric in HELDOUT_METRICS:
+            r = next((x for x in held if x["fit"] == a and x["reference"] == b and x["metric"] == metric
+                      and x["horizon"] == horizon), None)
+            if r is None:
+                continue
+            sure = "excludes 0" if r["low"] > 0 or r["high"] < 0 else "includes 0"
+            parts.append(f"{metric} {r['diff']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}] ({sure})")
+        if parts:
+            out.append(f"- Held out, H = {horizon}, {what} (`{a}` - `{b}`): " + "; ".join(parts) + ".")
+    return out

@@ -346,3 +346,53 @@ def test_cli_compare_quick_writes_every_output(tmp_path, eth_dir):
     assert {r["fit"] for r in rows} == {"ours_untuned", "ours_map", "ours_laplace", "ours_nuts"}
     held = list(csv.DictReader((out / "heldout.csv").open()))
     assert {r["metric"] for r in held} == {"nll", "energy", "coverage_50", "coverage_90"}
+
+
+def _samples(seed=0, preds=12, s=20, h=5):
+    """A samples.nc-shaped dataset: two methods on the same predictions, the second's samples
+    shifted away from the truth."""
+    import xarray as xr
+
+    rng = np.random.default_rng(seed)
+    truth = np.cumsum(rng.normal(size=(preds, h, 2)), axis=1)
+    a = truth[:, None] + rng.normal(scale=0.5, size=(preds, s, h, 2))
+    b = a + 0.4
+    agents = np.arange(preds) % 4
+    ds = xr.Dataset({
+        "samples_m": (("prediction", "sample", "step", "xy"), np.concatenate([a, b])),
+        "truth_m": (("prediction", "step", "xy"), np.concatenate([truth, truth])),
+        "truth_steps": ("prediction", np.full(2 * preds, h)),
+        "protocol": ("prediction", np.array(["full"] * (2 * preds))),
+        "method": ("prediction", np.array(["a"] * preds + ["b"] * preds)),
+        "scenario": ("prediction", np.full(2 * preds, -1)),
+        "robot_id": ("prediction", np.full(2 * preds, -1)),
+        "agent_id": ("prediction", np.concatenate([agents, agents])),
+        "t0_frame": ("prediction", np.concatenate([np.arange(preds), np.arange(preds)]) * 10),
+    })
+    return ds
+
+
+def test_paired_heldout_differences_are_those_of_the_same_predictions():
+    from crowdgp.analysis.compare import paired_heldout
+    from crowdgp.analysis.samples import score_samples
+
+    ds = _samples()
+    config = Config(horizons=(1, 5), bootstrap_samples=200)
+    rows = paired_heldout(ds, config, ["a", "b"], reference="a", metrics=("energy", "nll"))
+    scores = score_samples(ds, (1, 5))
+    for r in rows:
+        assert r["predictions"] == 12
+        v = scores.per_horizon[r["horizon"]][r["metric"]]
+        assert r["mean"] == pytest.approx(float(v[:12].mean() if r["fit"] == "a" else v[12:].mean()))
+        if r["fit"] == "b":
+            assert r["diff"] == pytest.approx(float((v[12:] - v[:12]).mean()))
+            assert r["low"] <= r["diff"] <= r["high"]
+    flipped = paired_heldout(ds, config, ["a", "b"], reference="a", metrics=("energy",), contrasts=[("a", "b")])
+    back = [r for r in flipped if r["reference"] == "b"]
+    ahead = [r for r in flipped if r["fit"] == "b" and r["reference"] == "a"]
+    assert len(back) == 2 and [r["diff"] for r in back] == pytest.approx([-r["diff"] for r in ahead])
+    energy_b = [r for r in rows if r["fit"] == "b" and r["metric"] == "energy"]
+    assert all(r["diff"] > 0 for r in energy_b)  # shifted samples score worse
+    with pytest.raises(ValueError, match="no prediction"):
+        paired_heldout(ds.assign(t0_frame=ds["t0_frame"] + np.r_[np.zeros(12), np.ones(12)].astype(int)),
+                       config, ["a", "b"], reference="a")
