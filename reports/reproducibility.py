@@ -150,7 +150,8 @@ print(f"frame {frame}: {len(forecast.agent_ids)} agents; samples {forecast.sampl
 # %% [markdown]
 # ## 7. The table: both protocols (quick run: the paper's protocol on one scenario), MAP vs NUTS
 # `reproduce` with `inference="nuts"` and the posterior above evaluates `ours` and `ours_untuned`
-# (MAP) and `ours_nuts` beside constant velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
+# (type-II ML) with its weak-prior twins `ours_map`, `ours_laplace` and `ours_nuts` beside constant
+# velocity, and exports `predictions.csv.gz` and `samples.nc`. The full
 # run also evaluates `crowdgp` and its full-Bayes twin `crowdgp_nuts`, whose motion-prior posterior
 # (magnitude-adjusted composite likelihood, ~10 min of NUTS) it samples into `motion_posterior.nc`,
 # and `crowdgp_cal` / `crowdgp_nuts_cal`, the same two recalibrated online from the scene's recent
@@ -161,7 +162,8 @@ from crowdgp.analysis.reproduce import DEFAULT_METHODS, reproduce
 from crowdgp.analysis.samples import table_from_outputs
 from crowdgp.analysis.table import read_table_csv, table_csv
 
-# ours_nuts is the full-Bayes twin of ours_untuned (the same training goals): both in the quick run
+# ours_map / ours_laplace / ours_nuts are the weak-prior twins of ours_untuned (the same training
+# goals): all four in the quick run
 methods = ["ours", "ours_untuned", "constant_velocity"] if QUICK else list(DEFAULT_METHODS)
 protocols = ["paper"] if QUICK else ["paper", "full"]
 run = reproduce(scene, config, OUT / "reproduction", methods=methods, protocols=protocols, progress=False,
@@ -184,3 +186,17 @@ recomputed = table_from_outputs(OUT / "reproduction", config)
 assert table_csv(recomputed) == (OUT / "reproduction" / "table.csv").read_text()
 print(f"table.csv ({len(table)} rows) recomputed from predictions.csv.gz and samples.nc: identical")
 print(f"run: {run['total_seconds']:.1f} s, methods {run['methods']}")
+
+# %% [markdown]
+# ## 9. MAP vs full Bayes: the four fits compared
+# `ours_untuned` (type-II ML), `ours_map` (the weak prior's mode), `ours_laplace` and `ours_nuts`:
+# PSIS-LOO and leave-future-out per training pedestrian, LOO-PIT, and the test part's forecasts
+# paired against `ours_untuned`, read from the run above (`crowdgp compare --run`,
+# `docs/workflow.md`).
+
+# %%
+from crowdgp.analysis.compare import run_compare
+
+compare_md = run_compare(scene, config, OUT / "compare", run_dir=OUT / "reproduction", quick=QUICK,
+                         lfo_draws=40 if QUICK else 400)
+print(compare_md.read_text())
