@@ -25,6 +25,10 @@ What is computed, per fit, all on the training pedestrians ``i`` (each with ever
   ``y_<i`` is the full posterior reweighted by ``1 / p(y_>=i | y_<i, theta)``, Pareto-smoothed
   (PSIS-LFO, Burkner, Gabry & Vehtari 2020, one step ahead, no refits: an origin whose Pareto k
   exceeds the threshold is counted, not refitted). Point fits: the plug-in terms.
+- **Exact K-fold over pedestrians** (:func:`kfold_terms`, ``--kfold K``): the one criterion here
+  without importance sampling. Each fold's pedestrians (interleaved in time) are held out, every
+  fit is made again on the others (NUTS at reduced settings, :data:`KFOLD_NUTS`) and each held-out
+  pedestrian is scored by ``log p(y_i | y_train)``; point fits and posteriors alike.
 - **Differences** (:func:`compare_rows`): ``elpd_diff = elpd - elpd_best`` and its standard error
   ``sqrt(P) sd(elpd_i - elpd_best_i)`` over the same pedestrians (``arviz_stats.compare``'s
   ``dse``; for the draw-based fits this table equals ``compare``'s, tested).
@@ -265,6 +269,116 @@ def lfo_terms(fitted: Fitted, gps, goal_data, config: Config, *, min_pedestrians
     return Terms(fitted.name, fitted.inference, "lfo", peds[scored], elpd, kh, np.nan, k_threshold, ll.shape[0])
 
 
+#: the NUTS settings of each K-fold refit (per GP; fewer than the full fit's, stated in the report)
+KFOLD_NUTS = dict(num_chains=2, num_warmup=300, num_samples=300)
+KFOLD_NUTS_QUICK = dict(num_chains=1, num_warmup=40, num_samples=40)
+
+
+def fold_of(goal_data, folds: int) -> dict[int, int]:
+    """Each training pedestrian's fold: its rank in time (first frame) modulo ``folds``, so that
+    every fold spans the video."""
+    from crowdgp.inference.posterior_groups import first_frames
+
+    first = first_frames(goal_data)
+    order = sorted(first, key=lambda p: (first[p], p))
+    return {p: r % folds for r, p in enumerate(order)}
+
+
+def without(goal_data, pedestrians) -> object:
+    """``goal_data`` without the pairs of ``pedestrians``."""
+    from crowdgp.models.features import GoalData, Pairs
+
+    drop = np.asarray(sorted(pedestrians))
+    pairs = []
+    for p in goal_data.pairs:
+        keep = ~np.isin(p.ped_ids, drop)
+        pairs.append(Pairs(p.grids[keep], p.velocities[keep], p.ped_ids[keep], p.frames[keep]))
+    return GoalData(tuple(pairs), np.asarray([len(np.unique(p.ped_ids)) for p in pairs]))
+
+
+def _held_out_gp(goal_data, g: int, a: int, train: set, pid: int):
+    """GP ``(g, a)`` on the pairs of the pedestrians ``train | {pid}``, padded to that goal's whole
+    size (one compiled shape per goal), and the group index of ``pid``."""
+    import jax
+    import jax.numpy as jnp
+
+    from crowdgp.inference.posterior_groups import GPData
+    from crowdgp.models.gp import collapse_pairs
+
+    p = goal_data.pairs[g]
+    keep = np.isin(p.ped_ids, sorted(train | {pid}))
+    size = len(np.unique(p.grids, axis=0))
+    data, layout, values = collapse_pairs(p.grids[keep], p.velocities[keep, a], p.ped_ids[keep], size, len(p.ped_ids))
+    one = lambda x: jnp.asarray(x)[None, None]  # noqa: E731
+    peds = np.unique(p.ped_ids[keep])
+    gp = GPData(jax.tree.map(one, data), jax.tree.map(one, layout), one(values), peds)
+    return gp, int(np.flatnonzero(peds == pid)[0])
+
+
+def kfold_terms(name: str, inference: str, goal_data, config: Config, *, folds: int, nuts: dict | None = None,
+                laplace_draws: int = 400, progress: bool = False) -> Terms:
+    """Exact K-fold over training pedestrians (module docstring): each fold's pedestrians held
+    out, the fit of ``inference`` made again on the others, each held-out pedestrian scored by
+    ``log p(y_i | y_train)`` under that refit (its goal's x and y GPs; the draws averaged for
+    ``laplace`` (the Gaussian's own draws, as the method predicts with them) and ``nuts``).
+    ``nuts``: the refits' sampler settings (default :data:`KFOLD_NUTS`)."""
+    import jax
+    from scipy.special import logsumexp
+
+    from crowdgp.inference.laplace_fit import fit_laplace
+    from crowdgp.inference.map_fit import fit_map
+    from crowdgp.inference.nuts_fit import fit_nuts
+    from crowdgp.inference.posterior_groups import pointwise_log_likelihood
+
+    assign = fold_of(goal_data, folds)
+    goal_of = {int(p): g for g, pairs in enumerate(goal_data.pairs) for p in np.unique(pairs.ped_ids)}
+    weak = config.replace(prior="weak")
+    terms, peds, draws_used = [], [], 1
+    for k in range(folds):
+        held = sorted(p for p, f in assign.items() if f == k)
+        train_data = without(goal_data, held)
+        if inference == "ml":
+            draws = point_draws(fit_map(train_data, config.replace(prior="flat")))
+        elif inference == "map":
+            draws = point_draws(fit_map(train_data, weak))
+        elif inference == "laplace":
+            start = fit_map(train_data, weak)
+            lf = fit_laplace(train_data, weak, start, key=jax.random.fold_in(jax.random.key(config.nuts_seed), k),
+                             num_draws=laplace_draws, groups=False)
+            draws = tree_draws(lf.posterior)
+        elif inference == "nuts":
+            nf = fit_nuts(train_data, weak, key=jax.random.fold_in(jax.random.key(config.nuts_seed), k),
+                          trim=False, groups=False, **(nuts or KFOLD_NUTS))
+            draws = tree_draws(nf.posterior)
+        else:
+            raise ValueError(f"unknown inference {inference!r}")
+        draws_used = len(draws[(0, 0)]["sigma_f"])
+        for pid in held:
+            g = goal_of[pid]
+            train = set(np.unique(train_data.pairs[g].ped_ids).tolist())
+            ll = 0.0
+            for a in range(2):
+                gp, col = _held_out_gp(goal_data, g, a, train, pid)
+                ll = ll + pointwise_log_likelihood(draws[(g, a)], gp, mean_function="constant",
+                                                   jitter=config.jitter)[0][:, col]
+            terms.append(float(logsumexp(ll) - np.log(len(ll))))
+            peds.append(pid)
+        if progress:
+            print(f"{name}: fold {k + 1}/{folds} ({len(held)} pedestrians)", flush=True)
+    peds = np.asarray(peds)
+    return Terms(name, inference, "kfold", peds, np.asarray(terms), np.full(len(peds), np.nan), np.nan, np.nan,
+                 draws_used)
+
+
+def paired_elpd(a: Terms, b: Terms) -> tuple[float, float]:
+    """``elpd(a) - elpd(b)`` over the same pedestrians and its standard error (``dse``)."""
+    ea, eb = a.elpd_i[np.argsort(a.pedestrians)], b.elpd_i[np.argsort(b.pedestrians)]
+    if not np.array_equal(np.sort(a.pedestrians), np.sort(b.pedestrians)):
+        raise ValueError(f"{a.name} and {b.name} are scored on other pedestrians")
+    diff = ea - eb
+    return float(diff.sum()), float(np.sqrt(len(diff)) * diff.std())
+
+
 def compare_rows(terms: Sequence[Terms]) -> list[dict]:
     """``compare.csv`` rows of fits scored by one criterion on the same pedestrians, best first:
     ``elpd``, its ``se`` (``sqrt(P) sd(elpd_i)``, sample sd), ``elpd_diff = elpd - elpd_best`` (zero or
@@ -497,10 +611,11 @@ def _fmt(v, digits=1) -> str:
 
 def run_compare(scene, config: Config, out: str | Path, *, run_dir: str | Path | None = None,
                 posterior: xr.DataTree | None = None, quick: bool = False, laplace_draws: int | None = None,
-                lfo_draws: int = 400, min_pedestrians: int = 10, progress: bool = False) -> Path:
+                lfo_draws: int = 400, min_pedestrians: int = 10, kfold: int = 0, progress: bool = False) -> Path:
     """``crowdgp compare``: fit the four, score them (module docstring), write into ``out``:
     ``compare.csv`` (PSIS-LOO and LFO rows), ``heldout.csv`` (paired held-out scores),
-    ``loo_pit.png``, ``calibration.png``, ``compare.md`` and ``run.json``. ``run_dir``: a
+    ``loo_pit.png``, ``calibration.png``, ``compare.md`` and ``run.json``. ``kfold``: also exact
+    K-fold over pedestrians with that many folds (:func:`kfold_terms`; refits). ``run_dir``: a
     ``reproduce --inference nuts`` folder whose ``posterior.nc`` and ``samples.nc`` are read
     (methods it lacks are evaluated here); returns the path of ``compare.md``."""
     import json
@@ -538,6 +653,15 @@ def run_compare(scene, config: Config, out: str | Path, *, run_dir: str | Path |
     lfo = [lfo_terms(f, gps, goal_data, config, min_pedestrians=min_pedestrians, num_draws=lfo_draws)
            for f in fits.values()]
     rows = compare_rows(loo) + compare_rows(lfo)
+    kfold_nuts = KFOLD_NUTS_QUICK if quick else KFOLD_NUTS
+    pairwise = []
+    if kfold:
+        kf = {f.name: kfold_terms(f.name, f.inference, goal_data, config, folds=kfold, nuts=kfold_nuts,
+                                  laplace_draws=min(laplace_draws, 400), progress=progress) for f in fits.values()}
+        rows += compare_rows(list(kf.values()))
+        pairwise = [(a, b, *paired_elpd(kf[a], kf[b])) for a, b in
+                    ((MAP_METHOD, UNTUNED_METHOD), (NUTS_METHOD, MAP_METHOD), (LAPLACE_METHOD, MAP_METHOD),
+                     (NUTS_METHOD, UNTUNED_METHOD))]
     write_text(out / "compare.csv", _csv(rows))
     pits = {name: loo_pit(f, gps, config) for name, f in fits.items()}
     plot_loo_pit(pits, out / "loo_pit.png")
@@ -547,18 +671,21 @@ def run_compare(scene, config: Config, out: str | Path, *, run_dir: str | Path |
     plot_calibration(ds, config, list(fits), out / "calibration.png")
     seconds = time.perf_counter() - t_start
     md = compare_markdown(rows, held, fits, pits, evaluated=evaluated, run_dir=run_dir, quick=quick,
-                          min_pedestrians=min_pedestrians, seconds=seconds)
+                          min_pedestrians=min_pedestrians, seconds=seconds, kfold=kfold, kfold_nuts=kfold_nuts,
+                          pairwise=pairwise)
     write_text(out / "compare.md", md)
     run = {"command": "compare", "quick": quick, "run": None if run_dir is None else Path(run_dir).name,
            "inputs_sha256": inputs, "laplace_draws": laplace_draws, "lfo_draws": lfo_draws,
-           "min_pedestrians": min_pedestrians, "evaluated_here": evaluated,
+           "min_pedestrians": min_pedestrians, "kfold": kfold, "kfold_nuts": kfold_nuts if kfold else None,
+           "evaluated_here": evaluated,
            "fit_seconds": {n: f.seconds for n, f in fits.items()}, "seconds": seconds,
            **stamp(config, scene.data_hash)}
     write_text(out / "run.json", json.dumps(run, indent=2) + "\n")
     return out / "compare.md"
 
 
-def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_pedestrians, seconds) -> str:
+def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_pedestrians, seconds, kfold=0,
+                     kfold_nuts=None, pairwise=()) -> str:
     """``compare.md``: the tables and what they show, computed from the rows."""
     md = ["# MAP vs full Bayes: the paper's model fitted four ways", "",
           "Same training pedestrians, goals and options; `ours_untuned` is type-II ML (flat priors, the paper), "
@@ -566,11 +693,17 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
           "weak-prior mode, `ours_nuts` the weak-prior posterior.", ""]
     if quick:
         md += ["Smoke settings (`--quick`): the machinery, not a verdict.", ""]
-    for crit, title, note in (
-            ("loo", "Leave one pedestrian out (PSIS-LOO)",
-             "Point fits: plug-in terms at the fitted point (optimistic: it saw the held-out pedestrian)."),
-            ("lfo", f"Leave future out (one pedestrian ahead, from the {min_pedestrians + 1}th in time)",
-             "PSIS-LFO without refits: origins with Pareto k above the threshold are counted in `k > good`.")):
+    sections = [
+        ("loo", "Leave one pedestrian out (PSIS-LOO)",
+         "Point fits: plug-in terms at the fitted point (optimistic: it saw the held-out pedestrian)."),
+        ("lfo", f"Leave future out (one pedestrian ahead, from the {min_pedestrians + 1}th in time)",
+         "PSIS-LFO without refits: origins with Pareto k above the threshold are counted in `k > good`.")]
+    if kfold:
+        sections.append(("kfold", f"Exact {kfold}-fold over pedestrians (refits)",
+                         f"Every fit made again without each fold (pedestrians interleaved in time); NUTS refits "
+                         f"{kfold_nuts['num_chains']} chains x ({kfold_nuts['num_warmup']} + "
+                         f"{kfold_nuts['num_samples']}) per GP; Laplace scored with its own draws."))
+    for crit, title, note in sections:
         md += [f"## {title}", "", note, "",
                "| fit | elpd | se | elpd_diff | dse | p | max Pareto k | k > good | draws |",
                "|---|---|---|---|---|---|---|---|---|"]
@@ -580,7 +713,7 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
                       f"{r['draws']} |")
         md.append("")
     md += ["## What the prior does, and what integrating over it does", ""]
-    for crit in ("loo", "lfo"):
+    for crit in [c for c, _, _ in sections]:
         by = {r["fit"]: r for r in rows if r["criterion"] == crit}
         pairs = ((MAP_METHOD, UNTUNED_METHOD, "the weak prior (MAP - ML)"),
                  (NUTS_METHOD, MAP_METHOD, "integrating (NUTS - MAP)"),
@@ -588,8 +721,8 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
         for a, b, what in pairs:
             d = by[a]["elpd_diff"] - by[b]["elpd_diff"]
             md.append(f"- {crit.upper()}, {what}: {d:+.1f} nats")
-    md += ["", "(Differences of the point fits' plug-in terms against the posterior fits' are upper bounds "
-           "for the point fits: their terms are optimistic.)", "",
+    md += ["", "(Under LOO, differences of the point fits' plug-in terms against the posterior fits' favour "
+           "the point fits: their terms are optimistic. K-fold refits every fit alike.)", "",
            "## Held-out forecasts (test part, `full` protocol)", "",
            f"Paired on {held[0]['predictions']} predictions scored for every fit; difference to "
            f"`{held[0]['reference']}` with a 95% pedestrian-cluster bootstrap interval."
@@ -622,6 +755,8 @@ def compare_markdown(rows, held, fits, pits, *, evaluated, run_dir, quick, min_p
                     cells.append(f"{r['diff']:+.3f} [{r['low']:+.3f}, {r['high']:+.3f}]")
                 md.append(f"| {metric} | {h} | " + " | ".join(cells) + " |")
     md += ["", "## What it shows", ""] + _findings(rows, held, reference, max(horizons))
+    md += [f"- Exact {kfold}-fold ELPD, `{a}` - `{b}`: {d:+.1f} nats (se {se:.1f}) over the same pedestrians."
+           for a, b, d, se in pairwise]
     md += ["", "## Calibration", "",
            "`loo_pit.png`: the LOO-PIT ECDF difference of the training pairs per GP; `calibration.png`: the "
            "ECDF difference of the truth's HDR level in the held-out forecasts. Both with 99% simultaneous "

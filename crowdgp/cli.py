@@ -417,6 +417,9 @@ def _compare_args(p):
     p.add_argument("--lfo-draws", type=int, default=400, help="draws used by leave-future-out (default 400)")
     p.add_argument("--min-pedestrians", type=int, default=10,
                    help="leave-future-out scores pedestrians after the first N in time (default 10)")
+    p.add_argument("--kfold", type=int, default=0, metavar="K",
+                   help="also exact K-fold over pedestrians: every fit made again without each fold (slow: "
+                        "NUTS refits; default 0, off)")
     p.add_argument("--no-progress", action="store_true")
 
 

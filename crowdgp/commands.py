@@ -276,7 +276,8 @@ def cmd_compare(args) -> int:
         config = _load_config(args)
     scene = _scene(args, config)
     md = run_compare(scene, config, args.out, run_dir=args.run, quick=args.quick, laplace_draws=args.laplace_draws,
-                     lfo_draws=args.lfo_draws, min_pedestrians=args.min_pedestrians, progress=not args.no_progress)
+                     lfo_draws=args.lfo_draws, min_pedestrians=args.min_pedestrians, kfold=args.kfold,
+                     progress=not args.no_progress)
     print(md.read_text())
     names = ("compare.csv", "heldout.csv", "loo_pit.png", "calibration.png", "run.json")
     print("written: " + ", ".join(str(md.with_name(n)) for n in (md.name, *names)))

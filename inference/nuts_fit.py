@@ -226,6 +226,7 @@ class _GPJob(NamedTuple):
     settings: dict
     num_prior_draws: int
     progress: bool
+    groups: bool = True
 
 
 class _GPResult(NamedTuple):
@@ -268,14 +269,15 @@ def _sample_gp(job: _GPJob, samplers: dict | None = None) -> _GPResult:
     t1 = time.perf_counter()
     groups = gp_groups(jax.random.fold_in(key, 1), mcmc.get_samples(group_by_chain=True), one,
                        mean_function=job.settings["mean_function"], jitter=job.settings["jitter"],
-                       num_prior_draws=job.num_prior_draws)
+                       num_prior_draws=job.num_prior_draws) if job.groups else {}
     return _GPResult(job.g, job.a, p, s, groups, t1 - t0, time.perf_counter() - t1)
 
 
 def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, num_warmup: int = 1000,
              num_samples: int = 1000, target_accept: float = 0.8, max_tree_depth: int = 10,
              chain_method: str = "sequential", progress: bool = False, trim: bool = True,
-             workers: int = 1, scheduler: str | None = None, num_prior_draws: int | None = None) -> NutsFit:
+             workers: int = 1, scheduler: str | None = None, num_prior_draws: int | None = None,
+             groups: bool = True) -> NutsFit:
     """Sample the hyperparameter posterior of every GP with NUTS (weak priors).
 
     Args:
@@ -300,6 +302,9 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
             (:mod:`crowdgp.executors`; ``workers`` is then ignored). The same draws.
         num_prior_draws: draws of the ``prior`` and ``prior_predictive`` groups (default
             ``num_samples``).
+        groups: compute the groups beyond ``posterior``, ``sample_stats`` and ``constant_data``
+            (pointwise log-likelihoods, priors, predictive draws); ``False``: the draws only (refits
+            whose trees are scored elsewhere), no child trees.
     """
     if chain_method not in CHAIN_METHODS:
         raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
@@ -323,7 +328,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     prior_n = num_samples if num_prior_draws is None else int(num_prior_draws)
     jobs = [_GPJob(g, a, jax.tree.map(np.asarray, gp_data(data, layout, velocity, pedestrians[g], g, a, trim)),
                    _key_parts(jax.random.fold_in(key, 2 * g + a)), num_cells, settings, prior_n,
-                   progress and workers <= 1) for g, a in order]
+                   progress and workers <= 1, groups) for g, a in order]
     done = {}
 
     def record(res):
@@ -354,12 +359,13 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     const = train_dataset(data)
     const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
     const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
-    groups = assemble_groups(done, goal_data, g_n)
-    const = xr.merge([const, groups.pop("constant_data")])
+    stacked = assemble_groups(done, goal_data, g_n) if groups else {}
+    if stacked:
+        const = xr.merge([const, stacked.pop("constant_data")])
     children = {gp_name(g, a): xr.DataTree.from_dict(gp_tree(done[(g, a)], config.mean_function))
-                for g in range(g_n) for a in range(2)}
+                for g in range(g_n) for a in range(2)} if groups else {}
     tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const,
-                                  **groups})
+                                  **stacked})
     for name, child in children.items():
         tree[name] = child
     wall = time.perf_counter() - t_all

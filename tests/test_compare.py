@@ -337,12 +337,12 @@ def test_cli_compare_quick_writes_every_output(tmp_path, eth_dir):
 
     out = tmp_path / "cmp"
     rc = main(["compare", "--quick", "--data", str(eth_dir), "--out", str(out), "--no-progress",
-               "--set", "full_frame_stride=200", "--laplace-draws", "100", "--lfo-draws", "40"])
+               "--set", "full_frame_stride=200", "--laplace-draws", "100", "--lfo-draws", "40", "--kfold", "2"])
     assert rc == 0
     for name in ("compare.md", "compare.csv", "heldout.csv", "loo_pit.png", "calibration.png", "run.json"):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader((out / "compare.csv").open()))
-    assert {r["criterion"] for r in rows} == {"loo", "lfo"}
+    assert {r["criterion"] for r in rows} == {"loo", "lfo", "kfold"}
     assert {r["fit"] for r in rows} == {"ours_untuned", "ours_map", "ours_laplace", "ours_nuts"}
     held = list(csv.DictReader((out / "heldout.csv").open()))
     assert {r["metric"] for r in held} == {"nll", "energy", "coverage_50", "coverage_90"}
@@ -396,3 +396,51 @@ def test_paired_heldout_differences_are_those_of_the_same_predictions():
     with pytest.raises(ValueError, match="no prediction"):
         paired_heldout(ds.assign(t0_frame=ds["t0_frame"] + np.r_[np.zeros(12), np.ones(12)].astype(int)),
                        config, ["a", "b"], reference="a")
+
+
+def test_kfold_terms_of_a_point_fit_equal_refitting_and_dense_conditioning(fits):
+    """Each held-out pedestrian is scored by the dense Gaussian conditional of its pairs given the
+    other folds' pairs of its goal, under the hyperparameters refitted without its fold."""
+    from crowdgp.analysis.compare import fold_of, kfold_terms, without
+    from crowdgp.inference.map_fit import fit_map
+    from crowdgp.models.gp import Hyper, masked_cov
+
+    gd = fits[0]
+    got = kfold_terms("ml", "ml", gd, CONFIG, folds=3)
+    assign = fold_of(gd, 3)
+    assert sorted(got.pedestrians) == list(range(10)) and set(assign.values()) == {0, 1, 2}
+    for pid, value in zip(got.pedestrians, got.elpd_i):
+        held = [p for p, f in assign.items() if f == assign[pid]]
+        refit = fit_map(without(gd, held), CONFIG)
+        g = 0 if pid < 6 else 1
+        p = gd.pairs[g]
+        tr, te = ~np.isin(p.ped_ids, held), p.ped_ids == pid
+        expected = 0.0
+        for a in range(2):
+            h = Hyper(*(jnp.asarray(np.asarray(v)[g, a]) for v in refit.hyper))
+            x = jnp.asarray(np.concatenate([p.grids[tr], p.grids[te]]))
+            n, m = int(tr.sum()), int(te.sum())
+            cov = np.asarray(masked_cov(h, x, jnp.full(n + m, float(h.sigma_n) ** 2), jnp.ones(n + m, bool),
+                                        CONFIG.jitter))
+            ytr, yte = p.velocities[tr, a] - float(h.mean), p.velocities[te, a] - float(h.mean)
+            solve = np.linalg.solve(cov[:n, :n], np.concatenate([ytr[:, None], cov[:n, n:]], axis=1))
+            mu, c = cov[n:, :n] @ solve[:, 0], cov[n:, n:] - cov[n:, :n] @ solve[:, 1:]
+            expected += stats.multivariate_normal(mu, c).logpdf(yte)
+        assert value == pytest.approx(expected, rel=1e-7), pid
+    # held out means held out: the refit of a fold never saw its pedestrians
+    assert all(pid not in np.unique(without(gd, [pid]).pairs[0 if pid < 6 else 1].ped_ids) for pid in range(10))
+
+
+@pytest.mark.slow
+def test_kfold_refits_posteriors_too(fits):
+    from crowdgp.analysis.compare import compare_rows, kfold_terms, paired_elpd
+
+    gd = fits[0]
+    nuts = kfold_terms("nuts", "nuts", gd, CONFIG, folds=2, nuts=dict(num_chains=1, num_warmup=20, num_samples=20))
+    lap = kfold_terms("laplace", "laplace", gd, CONFIG, folds=2, laplace_draws=30)
+    for t in (nuts, lap):
+        assert sorted(t.pedestrians) == list(range(10)) and np.all(np.isfinite(t.elpd_i))
+    assert nuts.draws == 20 and lap.draws == 30
+    d, se = paired_elpd(nuts, lap)
+    rows = {r["fit"]: r for r in compare_rows([nuts, lap])}
+    assert d == pytest.approx(rows["nuts"]["elpd"] - rows["laplace"]["elpd"]) and se > 0
