@@ -365,6 +365,9 @@ def kfold_terms(name: str, inference: str, goal_data, config: Config, *, folds: 
             peds.append(pid)
         if progress:
             print(f"{name}: fold {k + 1}/{folds} ({len(held)} pedestrians)", flush=True)
+        # every fold compiles programs of its own shapes: free them, or one process runs out of
+        # memory mappings (XLA keeps three per compiled program)
+        jax.clear_caches()
     peds = np.asarray(peds)
     return Terms(name, inference, "kfold", peds, np.asarray(terms), np.full(len(peds), np.nan), np.nan, np.nan,
                  draws_used)
