@@ -63,7 +63,8 @@ def ess_per_second(scene, config, *, num_chains: int = 2, num_warmup: int = 200,
 
     from crowdgp.inference.map_fit import goal_pairs
     from crowdgp.workers import blas_one_thread
-    from crowdgp.inference.nuts_fit import gp_data, make_mcmc, run_one
+    from crowdgp.inference.nuts_fit import make_mcmc, run_one
+    from crowdgp.inference.posterior_groups import gp_data
     from crowdgp.models.features import pairs_by_goal, train_split
 
     split = train_split(scene, config.num_train)

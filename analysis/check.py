@@ -35,7 +35,7 @@ def smallest_gp(scene, config):
     """The GP (goal, x axis) with the fewest distinct training grids, as
     :class:`~crowdgp.inference.posterior_groups.GPData`, and its goal."""
     from crowdgp.inference.map_fit import goal_pairs
-    from crowdgp.inference.nuts_fit import gp_data
+    from crowdgp.inference.posterior_groups import gp_data
     from crowdgp.models.features import pairs_by_goal, train_split
 
     goal_data = pairs_by_goal(scene, config, train_split(scene, config.num_train).train_ids)

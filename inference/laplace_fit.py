@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 
 from crowdgp.config import Config
 from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs
-from crowdgp.inference.posterior_groups import GPData, assemble_groups, gp_data, gp_groups, gp_name, gp_tree
+from crowdgp.inference.posterior_groups import GPData, gp_data, gp_groups, joint_tree
 from crowdgp.models.features import GoalData
 from crowdgp.models.interaction import interaction_model
 from crowdgp.workers import blas_one_thread
@@ -211,8 +211,6 @@ def fit_laplace(goal_data: GoalData, config: Config, start: InteractionFit, *, k
             log-likelihoods, priors, predictive draws; most of the time). ``False``: the draws
             only, what a predictor needs; the tree then has no child trees.
     """
-    from crowdgp.inference.nuts_fit import train_dataset
-
     if start.prior != "weak":
         raise ValueError(f"the Laplace approximation expands the weak-prior posterior; start is a {start.prior!r} fit")
     t0 = time.perf_counter()
@@ -244,26 +242,9 @@ def fit_laplace(goal_data: GoalData, config: Config, start: InteractionFit, *, k
                 done[(g, a)] = _Done(g, a, post, stats, extra)
                 gaussians[(g, a)] = q
                 ratios[(g, a)] = lp - log_q
-    posterior = xr.concat([xr.concat([done[(g, a)].posterior for a in range(2)], dim="axis") for g in range(g_n)],
-                          dim="goal")
-    if mf == "zero":
-        posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
-    stats = xr.concat([xr.concat([done[(g, a)].stats for a in range(2)], dim="axis") for g in range(g_n)], dim="goal")
-    stats = stats.assign_coords(axis=np.asarray(AXES))
     # the joint q and target are products over the independent GPs: draw d of every GP is joint draw d
-    root_stats = xr.Dataset({"lp": stats["lp"].sum(("goal", "axis")), "log_q": stats["log_q"].sum(("goal", "axis"))})
-    const = train_dataset(data)
-    const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
-    const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
-    stacked = assemble_groups(done, goal_data, g_n) if groups else {}
-    if stacked:
-        const = xr.merge([const, stacked.pop("constant_data")])
-    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": root_stats, "constant_data": const,
-                                  **stacked})
-    for g in range(g_n):
-        for a in range(2):
-            if groups:
-                tree[gp_name(g, a)] = xr.DataTree.from_dict(gp_tree(done[(g, a)], mf))
+    tree = joint_tree(done, goal_data, data, mf, groups=groups,
+                      root_stats=lambda st: xr.Dataset({k: st[k].sum(("goal", "axis")) for k in ("lp", "log_q")}))
     seconds = time.perf_counter() - t0
     tree.attrs.update(
         inference="Laplace approximation in the unconstrained space, one per GP", mean_function=mf, prior="weak",

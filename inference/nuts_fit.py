@@ -55,9 +55,7 @@ from crowdgp.config import Config
 from crowdgp.executors import describe, open_executor
 from crowdgp.workers import blas_one_thread
 from crowdgp.inference.map_fit import AXES, InteractionFit, goal_pairs, log_marginal
-from crowdgp.inference.posterior_groups import (  # noqa: F401  (gp_data, trim_one: read from here too)
-    GPData, assemble_groups, gp_data, gp_groups, gp_name, gp_tree, trim_one,
-)
+from crowdgp.inference.posterior_groups import GPData, gp_data, gp_groups, joint_tree
 from crowdgp.models.features import GoalData
 from crowdgp.models.gp import Collapsed, Hyper
 from crowdgp.models.interaction import interaction_model
@@ -127,23 +125,6 @@ def _to_tree(mcmc, g: int, a: int, num_cells: int) -> tuple[xr.Dataset, xr.Datas
     stats = tree["sample_stats"].to_dataset()
     stats = stats.expand_dims({"goal": [g], "axis": [AXES[a]]}).transpose("chain", "draw", "goal", "axis", ...)
     return post, stats
-
-
-def train_dataset(data: Collapsed) -> xr.Dataset:
-    """The collapsed training data as the ``constant_data`` variables of a posterior tree
-    (dims goal, axis, distinct[, cell])."""
-    gc = ("goal", "axis", "distinct")
-    return xr.Dataset(
-        {
-            "train_inputs": (gc + ("cell",), np.asarray(data.inputs), {"units": "neighbour count"}),
-            "train_mean": (gc, np.asarray(data.mean), {"units": "px/step"}),
-            "train_counts": (gc, np.asarray(data.counts)),
-            "train_within_ss": (gc, np.asarray(data.within_ss), {"units": "px^2/step^2"}),
-            "train_mask": (gc, np.asarray(data.mask).astype(np.int8)),
-        },
-        coords={"goal": np.arange(data.inputs.shape[0]), "axis": list(AXES),
-                "cell": np.arange(data.inputs.shape[-1]), "distinct": np.arange(data.inputs.shape[2])},
-    )
 
 
 def collapsed_from_tree(tree: xr.DataTree) -> Collapsed:
@@ -317,7 +298,6 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
     pedestrians = [np.unique(p.ped_ids) for p in goal_data.pairs]
     g_n, _, _, num_cells = data.inputs.shape
     seconds = np.zeros((g_n, 2))
-    posts, stats = [], []
     t_all = time.perf_counter()
     tasks = [(g, a) for g in range(g_n) for a in range(2)]
     # the largest GPs first, so that the last to finish is a short one
@@ -349,25 +329,7 @@ def fit_nuts(goal_data: GoalData, config: Config, *, key, num_chains: int = 4, n
         with open_executor(min(workers, len(jobs)), scheduler) as pool:
             for fut in as_completed([pool.submit(_sample_gp, job) for job in jobs]):
                 record(fut.result())
-    for g in range(g_n):
-        posts.append(xr.concat([done[(g, a)].posterior for a in range(2)], dim="axis"))
-        stats.append(xr.concat([done[(g, a)].stats for a in range(2)], dim="axis"))
-    posterior = xr.concat(posts, dim="goal")
-    if config.mean_function == "zero":
-        posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
-    sample_stats = xr.concat(stats, dim="goal").assign_coords(axis=np.asarray(AXES))
-    const = train_dataset(data)
-    const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
-    const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
-    stacked = assemble_groups(done, goal_data, g_n) if groups else {}
-    if stacked:
-        const = xr.merge([const, stacked.pop("constant_data")])
-    children = {gp_name(g, a): xr.DataTree.from_dict(gp_tree(done[(g, a)], config.mean_function))
-                for g in range(g_n) for a in range(2)} if groups else {}
-    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": sample_stats, "constant_data": const,
-                                  **stacked})
-    for name, child in children.items():
-        tree[name] = child
+    tree = joint_tree(done, goal_data, data, config.mean_function, groups=groups)
     wall = time.perf_counter() - t_all
     tree.attrs.update(
         inference="NUTS (numpyro), one sampler per GP", mean_function=config.mean_function, prior="weak",

@@ -278,6 +278,53 @@ def gp_tree(result, mean_function: str) -> dict[str, xr.Dataset]:
     return out
 
 
+def train_dataset(data: Collapsed) -> xr.Dataset:
+    """The collapsed training data as the ``constant_data`` variables of a posterior tree
+    (dims goal, axis, distinct[, cell])."""
+    gc = ("goal", "axis", "distinct")
+    return xr.Dataset(
+        {
+            "train_inputs": (gc + ("cell",), np.asarray(data.inputs), {"units": "neighbour count"}),
+            "train_mean": (gc, np.asarray(data.mean), {"units": "px/step"}),
+            "train_counts": (gc, np.asarray(data.counts)),
+            "train_within_ss": (gc, np.asarray(data.within_ss), {"units": "px^2/step^2"}),
+            "train_mask": (gc, np.asarray(data.mask).astype(np.int8)),
+        },
+        coords={"goal": np.arange(data.inputs.shape[0]), "axis": list(AXES),
+                "cell": np.arange(data.inputs.shape[-1]), "distinct": np.arange(data.inputs.shape[2])},
+    )
+
+
+def joint_tree(done: dict, goal_data, data: Collapsed, mean_function: str, *, groups: bool = True,
+               root_stats=None) -> xr.DataTree:
+    """The whole posterior tree from the per-GP results ``done[(g, a)]`` (``posterior``, ``stats``
+    and ``groups`` with goal/axis dims of length 1): at the root ``posterior`` and ``sample_stats``
+    concatenated along goal and axis, ``constant_data`` (the collapsed training data ``data``,
+    :func:`train_dataset`, and the counts) and with ``groups`` the stacked groups
+    (:func:`assemble_groups`) and one child tree per GP (:func:`gp_tree`). ``root_stats``: maps the
+    concatenated statistics to the root's (default: kept as they are)."""
+    g_n = len(goal_data.pairs)
+    cat = lambda field: xr.concat([xr.concat([getattr(done[(g, a)], field) for a in range(2)], dim="axis")  # noqa: E731
+                                   for g in range(g_n)], dim="goal")
+    posterior = cat("posterior")
+    if mean_function == "zero":
+        posterior["mean"] = xr.zeros_like(posterior["sigma_f"])
+    stats = cat("stats").assign_coords(axis=np.asarray(AXES))
+    const = train_dataset(data)
+    const["num_peds"] = ("goal", np.asarray(goal_data.num_peds))
+    const["num_pairs"] = ("goal", np.asarray([len(p.velocities) for p in goal_data.pairs]))
+    stacked = assemble_groups(done, goal_data, g_n) if groups else {}
+    if stacked:
+        const = xr.merge([const, stacked.pop("constant_data")])
+    tree = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": stats if root_stats is None else root_stats(stats),
+                                  "constant_data": const, **stacked})
+    if groups:
+        for g in range(g_n):
+            for a in range(2):
+                tree[gp_name(g, a)] = xr.DataTree.from_dict(gp_tree(done[(g, a)], mean_function))
+    return tree
+
+
 def assemble_groups(done: dict, goal_data, num_goals: int) -> dict[str, xr.Dataset]:
     """The root's stacked groups from the per-GP results ``done[(g, a)]``:
 

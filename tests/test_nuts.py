@@ -152,7 +152,7 @@ def test_prior_check_shapes_and_figure(synthetic, tmp_path):
 
 def _one_draw_tree(hyper: Hyper, fit: InteractionFit) -> xr.DataTree:
     """A posterior with one chain and one draw at ``hyper`` (batch ``(G, 2)``)."""
-    from crowdgp.inference.nuts_fit import train_dataset
+    from crowdgp.inference.posterior_groups import train_dataset
 
     g_n, _, m2 = hyper.lengthscale.shape
     coords = {"chain": [0], "draw": [0], "goal": np.arange(g_n), "axis": ["x", "y"], "cell": np.arange(m2)}
