@@ -55,3 +55,24 @@ def straight_tracks(num: int = 8, length: int = 12, seed: int = 0) -> tuple[dict
         tracks[pid] = start + velocity * np.arange(length)[:, None]
         starts[pid] = 6 * (pid - 1)
     return tracks, starts
+
+
+def two_goal_data(seed: int = 0):
+    """Synthetic training pairs of two goals: 2 grid cells with counts 0..2, pedestrians 0-5
+    (goal 0) and 6-9 (goal 1) of 4-8 pairs each, first seen in an interleaved time order
+    (goal 0 at frames 0, 10, ..., 50; goal 1 at 1, 21, 41, 61)."""
+    from crowdgp.models.features import GoalData, Pairs
+
+    rng = np.random.default_rng(seed)
+    pairs = []
+    ped = 0
+    for g, (peds, speed) in enumerate(((6, 4.0), (4, -3.0))):
+        sizes = rng.integers(4, 9, peds)
+        ids = np.repeat(np.arange(ped, ped + peds), sizes)
+        frames = np.concatenate([10 * (p if g == 0 else 2 * (p - 6) + 1) + np.arange(n) for p, n in
+                                 zip(range(ped, ped + peds), sizes)])
+        ped += peds
+        grids = rng.integers(0, 3, size=(len(ids), 2)).astype(float)
+        vel = np.stack([speed - 0.8 * grids[:, 0], 0.5 * grids[:, 1]], 1) + rng.normal(scale=0.7, size=(len(ids), 2))
+        pairs.append(Pairs(grids, vel, ids, frames))
+    return GoalData(tuple(pairs), np.array([6, 4]))

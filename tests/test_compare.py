@@ -11,24 +11,8 @@ import pytest
 from scipy import stats
 
 from crowdgp.config import Config
-from crowdgp.models.features import GoalData, Pairs
+from scenes import two_goal_data
 
-
-def _goal_data(seed: int = 0) -> GoalData:
-    """Two goals, 2 grid cells with counts 0..2, pedestrians of 4-8 pairs over time."""
-    rng = np.random.default_rng(seed)
-    pairs = []
-    ped = 0
-    for g, (peds, speed) in enumerate(((6, 4.0), (4, -3.0))):
-        sizes = rng.integers(4, 9, peds)
-        ids = np.repeat(np.arange(ped, ped + peds), sizes)
-        frames = np.concatenate([10 * (p if g == 0 else 2 * (p - 6) + 1) + np.arange(n) for p, n in
-                                 zip(range(ped, ped + peds), sizes)])
-        ped += peds
-        grids = rng.integers(0, 3, size=(len(ids), 2)).astype(float)
-        vel = np.stack([speed - 0.8 * grids[:, 0], 0.5 * grids[:, 1]], 1) + rng.normal(scale=0.7, size=(len(ids), 2))
-        pairs.append(Pairs(grids, vel, ids, frames))
-    return GoalData(tuple(pairs), np.array([6, 4]))
 
 
 CONFIG = Config(map_restarts=0)
@@ -40,7 +24,7 @@ def fits():
     from crowdgp.inference.laplace_fit import fit_laplace
     from crowdgp.inference.map_fit import fit_map
 
-    gd = _goal_data()
+    gd = two_goal_data()
     ml = fit_map(gd, CONFIG)
     mp = fit_map(gd, CONFIG.replace(prior="weak"))
     lf = fit_laplace(gd, CONFIG.replace(prior="weak"), mp, key=jax.random.key(3), num_draws=300, num_prior_draws=20)

@@ -10,30 +10,16 @@ import pytest
 
 from crowdgp.config import Config
 from crowdgp.inference.nuts_fit import fit_nuts
-from crowdgp.models.features import GoalData, Pairs
+from scenes import two_goal_data
 
 GROUPS = ("posterior", "sample_stats", "log_likelihood", "log_prior", "prior", "prior_predictive",
           "posterior_predictive", "observed_data")
 
 
-def _goal_data(seed: int = 0) -> GoalData:
-    """Two goals, 2 grid cells with counts 0..2, pedestrians of 4-8 pairs."""
-    rng = np.random.default_rng(seed)
-    pairs = []
-    ped = 0
-    for g, (peds, speed) in enumerate(((6, 4.0), (4, -3.0))):
-        sizes = rng.integers(4, 9, peds)
-        ids = np.repeat(np.arange(ped, ped + peds), sizes)
-        ped += peds
-        grids = rng.integers(0, 3, size=(len(ids), 2)).astype(float)
-        vel = np.stack([speed - 0.8 * grids[:, 0], 0.5 * grids[:, 1]], 1) + rng.normal(scale=0.7, size=(len(ids), 2))
-        pairs.append(Pairs(grids, vel, ids, np.arange(len(ids))))
-    return GoalData(tuple(pairs), np.array([6, 4]))
-
 
 @pytest.fixture(scope="module")
 def tree():
-    fit = fit_nuts(_goal_data(), Config(), key=jax.random.key(2), num_chains=2, num_warmup=80, num_samples=50,
+    fit = fit_nuts(two_goal_data(), Config(), key=jax.random.key(2), num_chains=2, num_warmup=80, num_samples=50,
                    trim=False, num_prior_draws=30)
     return fit.posterior
 
@@ -66,7 +52,7 @@ def test_root_log_likelihood_stacks_the_pedestrians(tree):
         both = sum(tree[f"gp_{g}_{a}"]["log_likelihood"]["velocity"] for a in ("x", "y"))
         np.testing.assert_array_equal(ll.sel(pedestrian=list(peds)).values, both.values)
     # one draw recomputed from the posterior and the data (goal 1, axis x, chain 1, draw 7)
-    data, layout, velocity = goal_pairs(_goal_data())
+    data, layout, velocity = goal_pairs(two_goal_data())
     post = tree["gp_1_x"]["posterior"].isel(chain=1, draw=7)
     hyper = Hyper(*(jnp.asarray(post[k].values) for k in ("sigma_f", "lengthscale", "sigma_n", "mean")))
     one = lambda a: a[1, 0]  # noqa: E731
@@ -86,10 +72,10 @@ def _shifted(tree, shift: float):
     import xarray as xr
 
     from crowdgp.inference.map_fit import goal_pairs
-    from crowdgp.inference.nuts_fit import gp_data
+    from crowdgp.inference.posterior_groups import gp_data
     from crowdgp.inference.posterior_groups import pointwise_log_likelihood
 
-    gd = _goal_data()
+    gd = two_goal_data()
     data, layout, velocity = goal_pairs(gd)
     lls = []
     for g in range(2):
@@ -162,9 +148,9 @@ def test_api_compare_ranks_posterior_and_point_fits(tree):
     from crowdgp import api
     from crowdgp.inference.map_fit import fit_map
 
-    nuts = api.Fit(None, tree, Config(), "nuts", "ab" * 32, _goal_data(), 0.0)
-    point = fit_map(_goal_data(), Config(map_restarts=0))
-    ml = api.Fit(point, api.point_tree(point, _goal_data(), Config()), Config(), "ml", "ab" * 32, _goal_data(), 0.0)
+    nuts = api.Fit(None, tree, Config(), "nuts", "ab" * 32, two_goal_data(), 0.0)
+    point = fit_map(two_goal_data(), Config(map_restarts=0))
+    ml = api.Fit(point, api.point_tree(point, two_goal_data(), Config()), Config(), "ml", "ab" * 32, two_goal_data(), 0.0)
     assert ml.tree["log_likelihood"]["velocity"].shape == (1, 1, 10)
     elpd, se = api.elpd_plugin(ml)
     assert np.isfinite(elpd) and se > 0
